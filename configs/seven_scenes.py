@@ -1,0 +1,25 @@
+"""Preset for Microsoft 7-Scenes (indoor, RGB-D ground truth, 640x480, focal 525)."""
+
+import dataclasses
+
+from sgl_jax.config import Config, DataConfig, ModelConfig, SelectionConfig, TrainConfig
+
+
+def get_config(preset: str = "paper") -> Config:
+    """``paper``: the paper-size net at full resolution; ``cpu``: a small net for laptops/CI."""
+    config = Config(
+        dataset="7scenes",
+        model=ModelConfig(width=1.0, spatial_layers=4),
+        selection=SelectionConfig(alpha=0.8),
+        data=DataConfig(image_height=480, image_width=640),
+    )
+    if preset == "paper":
+        return config
+    if preset == "cpu":
+        return dataclasses.replace(
+            config,
+            model=ModelConfig(width=0.25, spatial_layers=4),
+            data=dataclasses.replace(config.data, image_height=240, image_width=320),
+            train=TrainConfig(batch_size=2, stage1_steps=2000, stage2_steps=200),
+        )
+    raise KeyError(f"unknown preset {preset!r}; use 'paper' or 'cpu'")

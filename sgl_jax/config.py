@@ -1,0 +1,229 @@
+"""Configuration: frozen dataclasses holding every tunable number of the paper and the code.
+
+Each area of the library has its own section (``ModelConfig``, ``SelectionConfig``, ...);
+``Config`` composes them. Presets per dataset live in the repository's ``configs/`` folder
+(``configs/seven_scenes.py``, ``configs/cambridge.py``, ``configs/synthetic.py``), each
+exposing ``get_config(preset: str) -> Config``. Command lines override fields with dotted
+``key=value`` pairs (``model.width=0.25``, ``loss.beta=50``) through :func:`override`.
+
+Names follow the paper where the paper names the quantity: ``alpha`` (the confidence ratio of
+the dynamic threshold), ``beta`` and ``gamma`` (the weights in L_all), ``patch_size`` (8).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+from pathlib import Path
+from typing import Any
+
+# The network downsamples by three stride-2 convolutions, so one output cell is one 8x8 patch.
+PAPER_PATCH_SIZE = 8
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """The SGL network (paper Table 'Instantiation of the Receptive Branch and Structure Branch')."""
+
+    width: float = 1.0  # channel multiplier; 1.0 is the paper-size net
+    spatial_block: str = "conv"  # "conv" (S 1x1 convs) or "transformer"
+    spatial_layers: int = 4  # S in the paper's ablation: 2, 4 (default) or 6
+    transformer_heads: int = 8
+    transformer_layers: int = 1
+    transformer_mlp_ratio: float = 2.0
+    patch_size: int = PAPER_PATCH_SIZE
+    dtype: str = "float32"  # compute dtype: "float32" or "bfloat16"; params stay float32
+    input_mean: float = 0.45  # images are scaled to [0, 1], then (x - mean) / std
+    input_std: float = 0.25
+
+    def __post_init__(self) -> None:
+        if self.patch_size != PAPER_PATCH_SIZE:
+            raise ValueError(
+                f"patch_size={self.patch_size}: the network's three stride-2 convolutions fix "
+                f"the patch at {PAPER_PATCH_SIZE}x{PAPER_PATCH_SIZE}"
+            )
+        if self.spatial_block not in ("conv", "transformer"):
+            raise ValueError(f"spatial_block must be 'conv' or 'transformer', got {self.spatial_block!r}")
+        if self.dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"dtype must be 'float32' or 'bfloat16', got {self.dtype!r}")
+        if self.width <= 0:
+            raise ValueError(f"width must be positive, got {self.width}")
+
+
+@dataclasses.dataclass(frozen=True)
+class SelectionConfig:
+    """Keypoint refinement and the dynamic threshold (paper Eqs. B_uv, Thresh, Fine_uv)."""
+
+    alpha: float = 0.8  # Thresh = alpha * max(c) + (1 - alpha) * min(c); paper: 0.70 to 0.95
+
+
+@dataclasses.dataclass(frozen=True)
+class PnPConfig:
+    """Host-side OpenCV PnP + RANSAC."""
+
+    inlier_threshold_px: float = 10.0
+    iterations: int = 1000
+    confidence: float = 0.999
+    refine: bool = True  # cv2.solvePnPRefineLM on the RANSAC inliers
+    min_points: int = 6
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+    """Training losses (paper Section 'Bundle Adjustment Training')."""
+
+    beta: float = 100.0  # weight of L_trans in L_all
+    gamma: float = 0.25  # weight of L_BA in L_all
+    sigma_px: float = 4.0  # width of the confidence target exp(-(r_k / sigma)^2)
+    confidence_weight: float = 1.0
+    coord_clamp_m: float = 1.0  # robust clamp of the coordinate loss
+    repro_clamp_px: float = 50.0  # DSAC*-style bound on reprojection errors
+    min_depth_m: float = 0.1
+    max_depth_m: float = 1000.0
+    target_depth_m: float = 10.0  # depth of the fallback point for invalid predictions
+    pose_refine_steps: int = 5  # Gauss-Newton steps of the differentiable pose
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Dataset loading, training targets and augmentation."""
+
+    image_height: int = 480
+    image_width: int = 640
+    aug_scale_min: float = 2.0 / 3.0
+    aug_scale_max: float = 3.0 / 2.0
+    aug_rotation_deg: float = 30.0
+    aug_brightness: float = 0.1
+    aug_contrast: float = 0.1
+    aug_saturation: float = 0.1
+    prefetch: int = 2
+    skip_bad_frames: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Both training stages and checkpointing."""
+
+    batch_size: int = 4
+    stage1_steps: int = 100_000
+    stage2_steps: int = 10_000
+    learning_rate: float = 3e-4
+    stage2_learning_rate: float = 1e-5
+    warmup_steps: int = 500
+    bundle_size: int = 4  # k co-visible images per training image
+    checkpoint_every: int = 1000
+    keep_checkpoints: int = 3
+    log_every: int = 50
+    seed: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """Batch evaluation."""
+
+    batch_size: int = 4
+    prefetch: int = 2
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Everything a run needs; one preset per dataset in ``configs/``."""
+
+    dataset: str = "7scenes"  # "7scenes", "cambridge" or "synthetic"
+    model: ModelConfig = ModelConfig()
+    selection: SelectionConfig = SelectionConfig()
+    pnp: PnPConfig = PnPConfig()
+    loss: LossConfig = LossConfig()
+    data: DataConfig = DataConfig()
+    train: TrainConfig = TrainConfig()
+    eval: EvalConfig = EvalConfig()
+
+
+def _parse_value(text: str, current: Any) -> Any:
+    if isinstance(current, bool):
+        lowered = text.lower()
+        if lowered in ("1", "true", "yes", "on"):
+            return True
+        if lowered in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(f"expected a boolean, got {text!r}")
+    if isinstance(current, int):
+        return int(text)
+    if isinstance(current, float):
+        return float(text)
+    return text
+
+
+def override(config: Any, assignments: list[str] | tuple[str, ...]) -> Any:
+    """Returns ``config`` with dotted ``key=value`` assignments applied.
+
+    ``override(cfg, ["model.width=0.25", "loss.beta=50"])``. Values are parsed by the type of
+    the field they replace; an unknown key raises ``KeyError`` naming the valid ones.
+    """
+    for assignment in assignments:
+        if "=" not in assignment:
+            raise ValueError(f"override {assignment!r} is not of the form key=value")
+        key, text = assignment.split("=", 1)
+        config = _set_path(config, key.strip().split("."), text.strip(), key)
+    return config
+
+
+def _set_path(node: Any, path: list[str], text: str, full_key: str) -> Any:
+    names = [f.name for f in dataclasses.fields(node)]
+    if path[0] not in names:
+        raise KeyError(f"unknown config key {full_key!r}; {type(node).__name__} has {names}")
+    current = getattr(node, path[0])
+    if len(path) == 1:
+        if dataclasses.is_dataclass(current):
+            raise KeyError(f"{full_key!r} is a section; set one of its fields")
+        value = _parse_value(text, current)
+    else:
+        if not dataclasses.is_dataclass(current):
+            raise KeyError(f"{full_key!r}: {path[0]!r} is not a section")
+        value = _set_path(current, path[1:], text, full_key)
+    return dataclasses.replace(node, **{path[0]: value})
+
+
+def to_dict(config: Any) -> dict:
+    """A JSON-ready nested dict of a config dataclass."""
+    return dataclasses.asdict(config)
+
+
+def from_dict(cls: type, data: dict) -> Any:
+    """Rebuilds a (nested) config dataclass of type ``cls`` from :func:`to_dict` output."""
+    kwargs = {}
+    for field in dataclasses.fields(cls):
+        if field.name not in data:
+            continue
+        value = data[field.name]
+        default = getattr(cls(), field.name)
+        if dataclasses.is_dataclass(default):
+            value = from_dict(type(default), value)
+        kwargs[field.name] = value
+    return cls(**kwargs)
+
+
+def save_json(config: Any, path: str | Path) -> None:
+    Path(path).write_text(json.dumps(to_dict(config), indent=2, sort_keys=True) + "\n")
+
+
+def load_json(cls: type, path: str | Path) -> Any:
+    return from_dict(cls, json.loads(Path(path).read_text()))
+
+
+CONFIGS_DIR = Path(__file__).resolve().parents[1] / "configs"
+PRESET_FILES = {"7scenes": "seven_scenes.py", "cambridge": "cambridge.py", "synthetic": "synthetic.py"}
+
+
+def load_preset(dataset: str, preset: str = "paper") -> Config:
+    """The config of ``configs/<dataset file>.py`` for ``preset`` ("paper" or "cpu")."""
+    if dataset not in PRESET_FILES:
+        raise KeyError(f"no preset for dataset {dataset!r}; known: {sorted(PRESET_FILES)}")
+    path = CONFIGS_DIR / PRESET_FILES[dataset]
+    if not path.exists():
+        raise FileNotFoundError(f"preset file {path} is missing (configs/ ships with the repository)")
+    spec = importlib.util.spec_from_file_location(f"sgl_jax_configs_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.get_config(preset)
