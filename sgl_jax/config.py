@@ -24,7 +24,7 @@ PAPER_PATCH_SIZE = 8
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
-    """The SGL network (paper Table 'Instantiation of the Receptive Branch and Structure Branch')."""
+    """The SGL network (paper Table 'Instantiation of the Receptive Branch and ...')."""
 
     width: float = 1.0  # channel multiplier; 1.0 is the paper-size net
     spatial_block: str = "conv"  # "conv" (S 1x1 convs) or "transformer"
@@ -44,7 +44,9 @@ class ModelConfig:
                 f"the patch at {PAPER_PATCH_SIZE}x{PAPER_PATCH_SIZE}"
             )
         if self.spatial_block not in ("conv", "transformer"):
-            raise ValueError(f"spatial_block must be 'conv' or 'transformer', got {self.spatial_block!r}")
+            raise ValueError(
+                f"spatial_block must be 'conv' or 'transformer', got {self.spatial_block!r}"
+            )
         if self.dtype not in ("float32", "bfloat16"):
             raise ValueError(f"dtype must be 'float32' or 'bfloat16', got {self.dtype!r}")
         if self.width <= 0:
@@ -213,7 +215,11 @@ def load_json(cls: type, path: str | Path) -> Any:
 
 
 CONFIGS_DIR = Path(__file__).resolve().parents[1] / "configs"
-PRESET_FILES = {"7scenes": "seven_scenes.py", "cambridge": "cambridge.py", "synthetic": "synthetic.py"}
+PRESET_FILES = {
+    "7scenes": "seven_scenes.py",
+    "cambridge": "cambridge.py",
+    "synthetic": "synthetic.py",
+}
 
 
 def load_preset(dataset: str, preset: str = "paper") -> Config:
@@ -222,7 +228,9 @@ def load_preset(dataset: str, preset: str = "paper") -> Config:
         raise KeyError(f"no preset for dataset {dataset!r}; known: {sorted(PRESET_FILES)}")
     path = CONFIGS_DIR / PRESET_FILES[dataset]
     if not path.exists():
-        raise FileNotFoundError(f"preset file {path} is missing (configs/ ships with the repository)")
+        raise FileNotFoundError(
+            f"preset file {path} is missing (configs/ ships with the repository)"
+        )
     spec = importlib.util.spec_from_file_location(f"sgl_jax_configs_{path.stem}", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)

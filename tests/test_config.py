@@ -1,0 +1,43 @@
+"""Configs: presets load, overrides parse by field type, JSON round trip."""
+
+import dataclasses
+
+import pytest
+
+from sgl_jax import config as cfg
+
+
+@pytest.mark.parametrize("dataset", ["7scenes", "cambridge", "synthetic"])
+@pytest.mark.parametrize("preset", ["paper", "cpu"])
+def test_presets_load(dataset, preset):
+    config = cfg.load_preset(dataset, preset)
+    assert config.dataset == dataset
+    assert config.loss.beta == 100.0 and config.loss.gamma == 0.25
+    assert 0.7 <= config.selection.alpha <= 0.95
+    assert config.model.patch_size == 8
+
+
+def test_override_parses_by_type_and_rejects_unknown_keys():
+    config = cfg.override(cfg.Config(), ["model.width=0.5", "pnp.refine=false", "train.seed=3"])
+    assert config.model.width == 0.5 and config.pnp.refine is False and config.train.seed == 3
+    with pytest.raises(KeyError, match="widht"):
+        cfg.override(config, ["model.widht=1"])
+    with pytest.raises(KeyError, match="section"):
+        cfg.override(config, ["model=1"])
+    with pytest.raises(ValueError, match="key=value"):
+        cfg.override(config, ["model.width"])
+    with pytest.raises(ValueError, match="boolean"):
+        cfg.override(config, ["pnp.refine=maybe"])
+
+
+def test_json_round_trip(tmp_path):
+    config = cfg.override(cfg.load_preset("synthetic", "cpu"), ["model.spatial_block=transformer"])
+    cfg.save_json(config, tmp_path / "config.json")
+    assert cfg.load_json(cfg.Config, tmp_path / "config.json") == config
+
+
+def test_model_config_validates():
+    with pytest.raises(ValueError, match="patch"):
+        cfg.ModelConfig(patch_size=16)
+    with pytest.raises(ValueError, match="spatial_block"):
+        dataclasses.replace(cfg.ModelConfig(), spatial_block="mlp")
