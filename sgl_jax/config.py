@@ -121,6 +121,25 @@ class TrainConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class BundleConfig:
+    """BA-trainer bundles: co-visibility retrieval, SIFT matches, match tables (bundles.py)."""
+
+    covis_grid_x: int = 16  # pixels sampled per image row for the frustum overlap
+    covis_grid_y: int = 12  # pixels sampled per image column
+    min_overlap: float = 0.1  # symmetric overlap (fraction of samples) a neighbour needs
+    depth_tolerance: float = 0.2  # relative depth disagreement that marks a sample occluded
+    fallback_depth_m: float = 2.0  # sample depth when no frame of the scene has any depth
+    sift_features: int = 0  # cv2.SIFT_create nfeatures; 0 keeps all
+    ratio: float = 0.8  # Lowe ratio test: best distance < ratio * second best
+    fundamental_threshold_px: float = 1.0  # USAC_MAGSAC epipolar inlier threshold
+    fundamental_confidence: float = 0.999
+    fundamental_iterations: int = 10_000
+    min_matches: int = 15  # a pair with fewer verified matches keeps none
+    max_tracks: int = 1024  # T: rows of a bundle's fixed-shape match table
+    snap_to_keypoints: bool = True  # paper's pixel-wise matches: observation at SGL's keypoint
+
+
+@dataclasses.dataclass(frozen=True)
 class EvalConfig:
     """Batch evaluation."""
 
@@ -139,6 +158,7 @@ class Config:
     loss: LossConfig = LossConfig()
     data: DataConfig = DataConfig()
     train: TrainConfig = TrainConfig()
+    bundle: BundleConfig = BundleConfig()
     eval: EvalConfig = EvalConfig()
 
 
