@@ -1,0 +1,242 @@
+"""COLMAP models: a tiny reconstruction written here (text and binary, COLMAP's byte layout),
+read back and checked by reprojection; undistortion against COLMAP's distortion formulas."""
+
+import struct
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from sgl_jax import geometry
+from sgl_jax.data import colmap
+
+WIDTH, HEIGHT = 64, 48
+# (model, params): fx != fy and an off-centre principal point where the model allows it.
+CAMERAS = {
+    1: ("PINHOLE", [60.0, 52.0, 30.5, 21.0]),
+    2: ("SIMPLE_RADIAL", [58.0, 33.0, 22.5, -0.08]),
+    3: ("OPENCV", [61.0, 55.0, 29.0, 25.0, -0.1, 0.02, 0.003, -0.002]),
+    4: ("SIMPLE_PINHOLE", [50.0, 32.0, 24.0]),
+}
+
+
+def colmap_distort(model: str, params, normalized: np.ndarray) -> np.ndarray:
+    """Pixels of normalized undistorted camera coordinates [M, 2], COLMAP's formulas."""
+    p = np.asarray(params, np.float64)
+    x, y = normalized[:, 0], normalized[:, 1]
+    if model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
+        fx = fy = p[0]
+        cx, cy = p[1], p[2]
+    else:
+        fx, fy, cx, cy = p[:4]
+    r2 = x * x + y * y
+    k1 = k2 = p1 = p2 = 0.0
+    if model == "SIMPLE_RADIAL":
+        k1 = p[3]
+    elif model == "RADIAL":
+        k1, k2 = p[3], p[4]
+    elif model == "OPENCV":
+        k1, k2, p1, p2 = p[4:8]
+    radial = k1 * r2 + k2 * r2 * r2
+    dx = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    dy = y * radial + 2 * p2 * x * y + p1 * (r2 + 2 * y * y)
+    return np.stack([fx * (x + dx) + cx, fy * (y + dy) + cy], axis=-1)
+
+
+def make_scene(seed: int = 0):
+    """Points, per-image (camera id, R, t, qvec, raw observations with ids)."""
+    rng = np.random.default_rng(seed)
+    points = rng.uniform(-1.0, 1.0, (30, 3))
+    point_ids = np.arange(100, 130, dtype=np.int64)
+    images = []
+    for image_id, camera_id in zip((1, 2, 3, 4, 5), (1, 2, 3, 4, 1), strict=True):
+        rotvec = rng.normal(0.0, 0.15, 3)
+        R = cv2.Rodrigues(rotvec)[0]
+        t = np.array([0.0, 0.0, 5.0]) + rng.normal(0.0, 0.2, 3)
+        angle = np.linalg.norm(rotvec)
+        qvec = np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * rotvec / angle])
+        cam = points @ R.T + t
+        raw = colmap_distort(*CAMERAS[camera_id], cam[:, :2] / cam[:, 2:])
+        # Two untriangulated keypoints (id -1) and one pointing at a deleted point.
+        xys = np.concatenate([raw, [[5.0, 6.0], [7.5, 8.5], [9.0, 9.0]]])
+        ids = np.concatenate([point_ids, [-1, -1, 999]])
+        images.append((image_id, camera_id, R, t, qvec, xys, ids))
+    return points, point_ids, images
+
+
+def image_file_name(image_id: int) -> str:
+    return f"seq a/img_{image_id:03d}.png"  # a space and a folder, both legal in COLMAP
+
+
+def write_text(directory: Path, points, point_ids, images) -> None:
+    with open(directory / "cameras.txt", "w") as f:
+        f.write("# Camera list\n")
+        for cid, (model, params) in CAMERAS.items():
+            f.write(f"{cid} {model} {WIDTH} {HEIGHT} {' '.join(repr(v) for v in params)}\n")
+    with open(directory / "images.txt", "w") as f:
+        f.write("# Image list with two lines of data per image:\n#   ...\n")
+        for image_id, camera_id, _, t, qvec, xys, ids in images:
+            values = " ".join(repr(float(v)) for v in (*qvec, *t))
+            f.write(f"{image_id} {values} {camera_id} {image_file_name(image_id)}\n")
+            f.write(
+                " ".join(
+                    f"{float(x)!r} {float(y)!r} {i}" for (x, y), i in zip(xys, ids, strict=True)
+                )
+            )
+            f.write("\n")
+    with open(directory / "points3D.txt", "w") as f:
+        f.write("# 3D point list\n")
+        for row, (pid, xyz) in enumerate(zip(point_ids, points, strict=True)):
+            track = " ".join(f"{im[0]} {row}" for im in images)
+            xyz_text = " ".join(repr(float(v)) for v in xyz)
+            f.write(f"{pid} {xyz_text} 10 20 30 0.5 {track}\n")
+
+
+def write_binary(directory: Path, points, point_ids, images) -> None:
+    with open(directory / "cameras.bin", "wb") as f:
+        f.write(struct.pack("<Q", len(CAMERAS)))
+        for cid, (model, params) in CAMERAS.items():
+            model_id = colmap.CAMERA_MODELS[model][0]
+            f.write(struct.pack("<iiQQ", cid, model_id, WIDTH, HEIGHT))
+            f.write(struct.pack(f"<{len(params)}d", *params))
+    with open(directory / "images.bin", "wb") as f:
+        f.write(struct.pack("<Q", len(images)))
+        for image_id, camera_id, _, t, qvec, xys, ids in images:
+            f.write(struct.pack("<i4d3di", image_id, *qvec, *t, camera_id))
+            f.write(image_file_name(image_id).encode() + b"\0")
+            f.write(struct.pack("<Q", len(xys)))
+            for (x, y), i in zip(xys, ids, strict=True):
+                f.write(struct.pack("<ddq", x, y, i))
+    with open(directory / "points3D.bin", "wb") as f:
+        f.write(struct.pack("<Q", len(points)))
+        for row, (pid, xyz) in enumerate(zip(point_ids, points, strict=True)):
+            f.write(struct.pack("<Q3d3Bd", pid, *xyz, 10, 20, 30, 0.5))
+            f.write(struct.pack("<Q", len(images)))
+            for im in images:
+                f.write(struct.pack("<ii", im[0], row))
+
+
+def write_model(directory: Path, fmt: str, seed: int = 0):
+    directory.mkdir(parents=True, exist_ok=True)
+    scene = make_scene(seed)
+    (write_text if fmt == "txt" else write_binary)(directory, *scene)
+    return scene
+
+
+@pytest.mark.parametrize("fmt", ["txt", "bin"])
+def test_model_round_trip_poses_intrinsics_and_observations(tmp_path, fmt):
+    points, point_ids, images = write_model(tmp_path, fmt)
+    model = colmap.read_model(tmp_path)
+    assert colmap.find_model_files(tmp_path) == f".{fmt}"
+    assert sorted(model.cameras) == sorted(CAMERAS)
+    assert model.cameras[3].model == "OPENCV" and model.cameras[3].width == WIDTH
+    np.testing.assert_array_equal(model.points.ids, point_ids)
+    np.testing.assert_array_equal(model.points.rgb[0], [10, 20, 30])
+    assert len(model.points.tracks[4]) == len(images)
+    for image_id, camera_id, R, t, _, _, _ in images:
+        image = model.images[image_id]
+        assert image.name == image_file_name(image_id) and image.camera_id == camera_id
+        T = colmap.cam_to_world_from_colmap(image.qvec, image.tvec)[0]
+        # Independent: the pose drawn with cv2.Rodrigues, inverted by hand.
+        np.testing.assert_allclose(T[:3, :3], R.T, atol=1e-12)
+        np.testing.assert_allclose(T[:3, 3], -R.T @ t, atol=1e-12)
+        K, dist = colmap.camera_intrinsics(model.cameras[camera_id])
+        pixels, xyz = colmap.image_observations(model, image, K, dist)
+        assert pixels.dtype == np.float32 and xyz.dtype == np.float64
+        # Project the stored 3D points with the recovered pose and K (NumPy pinhole).
+        cam = (xyz - T[:3, 3]) @ T[:3, :3]
+        expected = cam[:, :2] / cam[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
+        inside = np.all((expected >= 0) & (expected < [WIDTH, HEIGHT]), axis=1)
+        assert inside.sum() == len(pixels) > 20  # the -1 and 999 observations are dropped
+        np.testing.assert_allclose(pixels, expected[inside], atol=1e-4)
+
+
+def test_text_and_binary_agree(tmp_path):
+    write_model(tmp_path / "t", "txt")
+    write_model(tmp_path / "b", "bin")
+    a, b = colmap.read_model(tmp_path / "t"), colmap.read_model(tmp_path / "b")
+    for image_id in a.images:
+        np.testing.assert_array_equal(a.images[image_id].xys, b.images[image_id].xys)
+        np.testing.assert_array_equal(a.images[image_id].qvec, b.images[image_id].qvec)
+    np.testing.assert_array_equal(a.points.xyz, b.points.xyz)
+
+
+def test_intrinsics_of_each_model():
+    for cid, (model, params) in CAMERAS.items():
+        K, dist = colmap.camera_intrinsics(
+            colmap.Camera(cid, model, WIDTH, HEIGHT, np.array(params))
+        )
+        geometry.validate_intrinsics(K)
+        fx, fy = (params[0], params[0]) if model.startswith("SIMPLE") else params[:2]
+        cx, cy = params[1:3] if model.startswith("SIMPLE") else params[2:4]
+        np.testing.assert_array_equal(K, geometry.intrinsics(fx, fy, cx, cy))
+        assert dist.size == {"PINHOLE": 0, "SIMPLE_PINHOLE": 0}.get(model, 4)
+    fisheye = colmap.Camera(9, "OPENCV_FISHEYE", WIDTH, HEIGHT, np.zeros(8))
+    with pytest.raises(ValueError, match="OPENCV_FISHEYE is not supported"):
+        colmap.camera_intrinsics(fisheye)
+
+
+@pytest.mark.parametrize(
+    "model,params",
+    [
+        ("SIMPLE_RADIAL", [300.0, 320.0, 240.0, -0.25]),
+        ("RADIAL", [300.0, 310.0, 250.0, -0.2, 0.05]),
+        ("OPENCV", [320.0, 290.0, 330.0, 230.0, -0.25, 0.06, 0.004, -0.003]),
+    ],
+)
+def test_undistort_points_inverts_colmap_distortion(model, params):
+    rng = np.random.default_rng(1)
+    # Up to ~38 degrees off-axis, where these (strong) distortions are still invertible.
+    normalized = rng.uniform(-0.7, 0.7, (200, 2)) * [1.0, 0.75]
+    raw = colmap_distort(model, params, normalized)
+    K, dist = colmap.camera_intrinsics(colmap.Camera(1, model, 640, 480, np.array(params)))
+    undistorted = colmap.undistort_points(raw, K, dist)
+    expected = normalized * K[[0, 1], [0, 1]] + K[:2, 2]
+    np.testing.assert_allclose(undistorted, expected, atol=1e-6)
+
+
+def test_undistort_image_follows_the_pixel_centre_convention():
+    """A distorted image whose value is its own x (y) coordinate at each pixel centre: after
+    undistortion, pixel centre v must hold distort(v)'s coordinates (bilinear is exact on a
+    linear ramp up to remap's 1/32 px fixed-point weights); a half-pixel convention slip would
+    show as a 0.5 error."""
+    model, params = "OPENCV", [70.0, 64.0, 41.0, 29.5, -0.15, 0.03, 0.002, -0.001]
+    height, width = 60, 80
+    centres = np.asarray(geometry.pixel_centers(height, width), np.float64)
+    image = centres.astype(np.float32)  # [H, W, 2]: channel 0 = x, channel 1 = y
+    K, dist = colmap.camera_intrinsics(colmap.Camera(1, model, width, height, np.array(params)))
+    out = colmap.undistort_image(image, K, dist)
+    normalized = (centres.reshape(-1, 2) - K[:2, 2]) / K[[0, 1], [0, 1]]
+    source = colmap_distort(model, params, normalized).reshape(height, width, 2)
+    interior = np.all((source > 1.0) & (source < [width - 1.0, height - 1.0]), axis=-1)
+    assert interior.mean() > 0.8
+    np.testing.assert_allclose(out[interior], source[interior], atol=1.0 / 32)
+
+
+def test_split_every_nth_and_list(tmp_path):
+    names = [f"img_{i:02d}.jpg" for i in range(10)][::-1]
+    split = colmap.split_images(names, test_every=4)
+    assert split["test"] == ["img_00.jpg", "img_04.jpg", "img_08.jpg"]
+    assert len(split["train"]) == 7 and not set(split["train"]) & set(split["test"])
+    (tmp_path / "test.txt").write_text("# test images\nimg_03\nimg_07.jpg\n")
+    split = colmap.split_images(names, test_list=tmp_path / "test.txt")
+    assert split["test"] == ["img_03.jpg", "img_07.jpg"]
+    (tmp_path / "bad.txt").write_text("img_99\n")
+    with pytest.raises(ValueError, match="not in the model"):
+        colmap.split_images(names, test_list=tmp_path / "bad.txt")
+    with pytest.raises(ValueError, match="exactly one"):
+        colmap.split_images(names)
+
+
+def test_bad_files_are_named(tmp_path):
+    write_model(tmp_path, "bin")
+    data = (tmp_path / "images.bin").read_bytes()
+    (tmp_path / "images.bin").write_bytes(data[:-5])
+    with pytest.raises(ValueError, match="images.bin: truncated"):
+        colmap.read_model(tmp_path)
+    (tmp_path / "cameras.txt").write_text("1 PINHOLE 64 48 60 52 30\n")
+    with pytest.raises(ValueError, match=r"cameras.txt:1: model PINHOLE needs 4"):
+        colmap.read_cameras_text(tmp_path / "cameras.txt")
+    with pytest.raises(FileNotFoundError, match="no COLMAP model"):
+        colmap.read_model(tmp_path / "nowhere")
