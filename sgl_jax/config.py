@@ -145,6 +145,8 @@ class EvalConfig:
 
     batch_size: int = 4
     prefetch: int = 2
+    thresholds: tuple = ((5.0, 5.0), (2.0, 2.0), (10.0, 10.0))  # (cm, deg) accuracy bins
+    saliency_frames: int = 3  # test frames drawn as confidence saliency maps by --figures
 
 
 @dataclasses.dataclass(frozen=True)

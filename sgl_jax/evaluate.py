@@ -1,0 +1,439 @@
+"""Batch evaluation of a scene: per-frame pose errors, the paper's summary, the alpha sweep.
+
+Owns the evaluation loop. A background thread loads test frames and packs them into
+fixed-size batches (the last one padded with blank images and masked, so the jitted network
+compiles once); the network forward (``model.apply``) runs jit-compiled per batch; keypoint
+selection (``keypoints.select_keypoints``) runs jitted and vmapped over the batch and over
+every alpha at once; PnP+RANSAC (``pnp.solve_pnp_ransac_host``, OpenCV) runs per image on the
+host. Errors and summaries come from :mod:`sgl_jax.metrics`.
+
+Public API (``bin/eval`` and the end of ``bin/train`` call these)::
+
+    evaluate_scene(params: SGLParams, scene_or_frames: Scene | FrameList | Sequence[Frame],
+                   config: Config | None = None, *, alpha: float | None = None,
+                   batch_size: int | None = None, skip_bad_frames: bool = False,
+                   name: str | None = None, progress: bool = True) -> dict
+        {"scene": str, "alpha": float, "summary": {frames, median_translation_cm,
+         median_rotation_deg, within_5cm_5deg, within_2cm_2deg, within_10cm_10deg, failures,
+         frames_per_second}, "frames": [per-frame dict], "skipped": [{"index", "name",
+         "error"}]}
+        per-frame dict: name, index, success, translation_error_cm, rotation_error_deg
+        (inf on failure), inliers, kept, network_ms, pnp_ms, cam_to_world (predicted [4][4]),
+        gt_cam_to_world ([4][4]).
+
+    sweep_alpha(params, scene_or_frames, alphas: Sequence[float], config=None, *,
+                batch_size=None, skip_bad_frames=False, name=None, progress=True) -> dict
+        {"scene", "alphas": [float], "results": [evaluate_scene-style dict per alpha]}; the
+        network runs once per frame, only selection and PnP repeat per alpha.
+
+    write_json(result: dict, path) / load_results(path) -> list[dict]   (JSON I/O; non-finite
+        numbers are written as null and read back as inf)
+
+Failures are never dropped: a failed PnP is a frame with infinite errors; a frame that cannot
+be loaded raises :class:`EvaluationError` naming it, or with ``skip_bad_frames`` is listed
+under ``"skipped"`` (and counted by ``bin/eval``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import queue
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from sgl_jax import keypoints, metrics, model, pnp
+from sgl_jax.config import Config
+from sgl_jax.model import SGLParams
+
+PATCH = 8
+
+
+class EvaluationError(RuntimeError):
+    """A scene or frame that cannot be evaluated; the message names it and the problem."""
+
+
+def _network_impl(params: SGLParams, images: jax.Array) -> tuple[jax.Array, jax.Array]:
+    return model.apply(params, images)
+
+
+def _select_impl(conf: jax.Array, alphas: jax.Array) -> keypoints.Keypoints:
+    """Keypoints ``[A, B, N, ...]`` of confidence maps ``[B, h, w, 64]`` for alphas ``[A]``."""
+    per_image = jax.vmap(keypoints.select_keypoints, in_axes=(0, None))
+    return jax.vmap(per_image, in_axes=(None, 0))(conf, alphas)
+
+
+# Module-level so the compile cache outlives one call (its size is what the tests check).
+_network = jax.jit(_network_impl)
+_select = jax.jit(_select_impl)
+
+
+class _Batch(NamedTuple):
+    images: np.ndarray  # [B, H, W, 3] uint8, rows >= count are blank padding
+    K: np.ndarray  # [B, 3, 3] float64
+    gt: np.ndarray  # [B, 4, 4] float64 camera-to-world
+    indices: list[int]  # [count] frame index in the split
+    names: list[str]  # [count]
+    count: int
+
+
+def _frames_of(scene_or_frames: Any) -> Sequence:
+    if hasattr(scene_or_frames, "split") and callable(scene_or_frames.split):
+        try:
+            frames = scene_or_frames.split("test")
+        except (FileNotFoundError, KeyError, ValueError) as error:
+            raise EvaluationError(
+                f"scene {getattr(scene_or_frames, 'name', scene_or_frames)!r} has no usable "
+                f"test split: {error}"
+            ) from error
+    else:
+        frames = scene_or_frames
+    if len(frames) == 0:
+        raise EvaluationError(
+            f"scene {getattr(scene_or_frames, 'name', '?')!r}: the test split has no frames"
+        )
+    return frames
+
+
+def _frame_name(frames: Sequence, index: int) -> str:
+    names = getattr(frames, "names", None)
+    return str(names[index]) if names is not None else f"frame {index}"
+
+
+def _batches(
+    frames: Sequence,
+    batch_size: int,
+    skip_bad_frames: bool,
+    skipped: list[dict],
+) -> Iterator[_Batch]:
+    """Fixed-size batches of frames; bad frames raise or (``skip_bad_frames``) are recorded.
+
+    Images are cropped at the bottom/right to multiples of 8 (K unchanged, see DESIGN.md);
+    every image must then have the first good frame's size, since a batch has one shape.
+    """
+    shape = None
+    pending: list[tuple[int, Any]] = []
+
+    def pack(items: list[tuple[int, Any]]) -> _Batch:
+        images = np.zeros((batch_size, *shape), dtype=np.uint8)
+        K = np.tile(np.eye(3), (batch_size, 1, 1))
+        gt = np.tile(np.eye(4), (batch_size, 1, 1))
+        for row, (_, frame) in enumerate(items):
+            images[row] = frame.image[: shape[0], : shape[1]]
+            K[row] = frame.K
+            gt[row] = frame.cam_to_world
+        return _Batch(images, K, gt, [i for i, _ in items], [f.name for _, f in items], len(items))
+
+    for index in range(len(frames)):
+        try:
+            frame = frames[index]
+            image = np.asarray(frame.image)
+            if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+                raise ValueError(f"image must be [H, W, 3] uint8, got {image.shape} {image.dtype}")
+            cropped = (image.shape[0] // PATCH * PATCH, image.shape[1] // PATCH * PATCH, 3)
+            if min(cropped[:2]) == 0:
+                raise ValueError(f"image {image.shape[:2]} is smaller than one 8x8 patch")
+            if shape is None:
+                shape = cropped
+            elif cropped != shape:
+                raise ValueError(
+                    f"image size {image.shape[:2]} differs from the first test image's "
+                    f"(cropped to {shape[:2]}); one scene must have one image size"
+                )
+        except Exception as error:  # noqa: BLE001 - every load failure is reported by name
+            name = _frame_name(frames, index)
+            if not skip_bad_frames:
+                raise EvaluationError(
+                    f"test frame {index} ({name}) cannot be used: {error} "
+                    "(pass --skip-bad-frames to skip and count such frames)"
+                ) from error
+            skipped.append({"index": index, "name": name, "error": str(error)})
+            continue
+        pending.append((index, frame))
+        if len(pending) == batch_size:
+            yield pack(pending)
+            pending = []
+    if pending:
+        yield pack(pending)
+
+
+_DONE = object()
+
+
+def _prefetch(iterator: Iterator, depth: int) -> Iterator:
+    """Runs ``iterator`` in a background thread, ``depth`` items ahead; re-raises its errors."""
+    items: queue.Queue = queue.Queue(maxsize=max(1, depth))
+    stop = threading.Event()
+
+    def put(item: Any) -> None:
+        while not stop.is_set():
+            try:
+                items.put(item, timeout=0.1)
+                return
+            except queue.Full:
+                continue
+
+    def work() -> None:
+        try:
+            for item in iterator:
+                put(item)
+                if stop.is_set():
+                    return
+            put(_DONE)
+        except BaseException as error:  # noqa: BLE001 - handed to the consumer thread
+            put(error)
+
+    thread = threading.Thread(target=work, name="sgl-eval-prefetch", daemon=True)
+    thread.start()
+    try:
+        while True:
+            item = items.get()
+            if item is _DONE:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        thread.join(timeout=5.0)
+
+
+def _run(
+    params: SGLParams,
+    scene_or_frames: Any,
+    alphas: Sequence[float],
+    config: Config,
+    batch_size: int | None,
+    skip_bad_frames: bool,
+    progress: bool,
+) -> tuple[list[list[dict]], list[dict], float]:
+    """Per-alpha per-frame records, skipped frames and the timed wall-clock seconds."""
+    frames = _frames_of(scene_or_frames)
+    batch_size = int(batch_size or config.eval.batch_size)
+    if batch_size < 1:
+        raise ValueError(f"batch size must be >= 1, got {batch_size}")
+    alpha_array = jnp.asarray(np.asarray(alphas, dtype=np.float32))
+    chex.assert_rank(alpha_array, 1)
+    records: list[list[dict]] = [[] for _ in alphas]
+    skipped: list[dict] = []
+    batches = _prefetch(
+        _batches(frames, batch_size, skip_bad_frames, skipped), config.eval.prefetch
+    )
+    bar = tqdm(total=len(frames), desc="evaluate", unit="frame", disable=not progress)
+    start = None
+    try:
+        for batch in batches:
+            if start is None:
+                # Compile outside the timed region: frames/s is the steady-state throughput.
+                jax.block_until_ready(_select(_network(params, batch.images)[1], alpha_array))
+                start = time.perf_counter()
+            t0 = time.perf_counter()
+            coords, conf = _network(params, batch.images)
+            kp = _select(conf, alpha_array)
+            coords, pixels, mask = jax.device_get(
+                (coords.reshape(coords.shape[0], -1, 3), kp.pixels, kp.mask)
+            )
+            network_ms = 1000.0 * (time.perf_counter() - t0) / batch.count
+            for row in range(batch.count):
+                for a in range(len(alphas)):
+                    t1 = time.perf_counter()
+                    result = pnp.solve_pnp_ransac_host(
+                        coords[row], pixels[a, row], mask[a, row], batch.K[row], config.pnp
+                    )
+                    pnp_ms = 1000.0 * (time.perf_counter() - t1)
+                    records[a].append(
+                        _record(batch, row, result, int(mask[a, row].sum()), network_ms, pnp_ms)
+                    )
+            bar.update(batch.count)
+    finally:
+        bar.close()
+    if start is None:
+        raise EvaluationError(f"no test frame of {len(frames)} could be loaded: {skipped[:3]}")
+    return records, skipped, time.perf_counter() - start
+
+
+def _record(batch: _Batch, row: int, result: Any, kept: int, network_ms: float, pnp_ms: float):
+    success = bool(result.success)
+    cam_to_world = np.asarray(result.cam_to_world, dtype=np.float64)
+    if success:
+        translation_cm, rotation_deg = metrics.pose_errors(batch.gt[row], cam_to_world)
+        success = math.isfinite(translation_cm) and math.isfinite(rotation_deg)
+    if not success:
+        translation_cm = rotation_deg = math.inf
+    return {
+        "name": batch.names[row],
+        "index": batch.indices[row],
+        "success": success,
+        "translation_error_cm": translation_cm,
+        "rotation_error_deg": rotation_deg,
+        "inliers": int(result.num_inliers),
+        "kept": kept,
+        "network_ms": network_ms,
+        "pnp_ms": pnp_ms,
+        "cam_to_world": cam_to_world.tolist(),
+        "gt_cam_to_world": batch.gt[row].tolist(),
+    }
+
+
+def _result(
+    name: str,
+    alpha: float,
+    records: list[dict],
+    skipped: list[dict],
+    elapsed: float,
+    config: Config,
+) -> dict:
+    summary = metrics.summarize(
+        [r["translation_error_cm"] for r in records],
+        [r["rotation_error_deg"] for r in records],
+        [r["success"] for r in records],
+        elapsed,
+        config.eval.thresholds,
+    )
+    return {
+        "scene": name,
+        "alpha": float(alpha),
+        "summary": summary,
+        "frames": records,
+        "skipped": skipped,
+    }
+
+
+def _scene_name(scene_or_frames: Any, name: str | None) -> str:
+    return name or str(getattr(scene_or_frames, "name", "scene"))
+
+
+def evaluate_scene(
+    params: SGLParams,
+    scene_or_frames: Any,
+    config: Config | None = None,
+    *,
+    alpha: float | None = None,
+    batch_size: int | None = None,
+    skip_bad_frames: bool = False,
+    name: str | None = None,
+    progress: bool = True,
+) -> dict:
+    """Localizes every test frame and summarises the errors (see the module docstring).
+
+    scene_or_frames: a ``data.Scene`` (its "test" split is used), a ``FrameList`` or any
+    sequence of ``Frame``. ``alpha`` defaults to ``config.selection.alpha``, ``batch_size``
+    to ``config.eval.batch_size``.
+    """
+    config = config or Config()
+    alpha = config.selection.alpha if alpha is None else float(alpha)
+    records, skipped, elapsed = _run(
+        params, scene_or_frames, [alpha], config, batch_size, skip_bad_frames, progress
+    )
+    return _result(_scene_name(scene_or_frames, name), alpha, records[0], skipped, elapsed, config)
+
+
+def sweep_alpha(
+    params: SGLParams,
+    scene_or_frames: Any,
+    alphas: Sequence[float],
+    config: Config | None = None,
+    *,
+    batch_size: int | None = None,
+    skip_bad_frames: bool = False,
+    name: str | None = None,
+    progress: bool = True,
+) -> dict:
+    """:func:`evaluate_scene` for every alpha, with one network forward per frame.
+
+    Each result's ``frames_per_second`` is the sweep's total frames / total time, i.e. the
+    throughput of evaluating all alphas together.
+    """
+    config = config or Config()
+    alphas = [float(a) for a in alphas]
+    if not alphas:
+        raise ValueError("alpha sweep needs at least one alpha")
+    records, skipped, elapsed = _run(
+        params, scene_or_frames, alphas, config, batch_size, skip_bad_frames, progress
+    )
+    scene = _scene_name(scene_or_frames, name)
+    return {
+        "scene": scene,
+        "alphas": alphas,
+        "results": [
+            _result(scene, a, per_frame, skipped, elapsed, config)
+            for a, per_frame in zip(alphas, records, strict=True)
+        ],
+    }
+
+
+def parse_sweep(text: str) -> list[float]:
+    """Alphas of ``"START:STOP:STEP"``, STOP included when on the grid (``0.5:0.99:0.05``)."""
+    try:
+        start, stop, step = (float(x) for x in text.split(":"))
+    except ValueError as error:
+        raise ValueError(
+            f"--alpha-sweep {text!r} must be START:STOP:STEP, e.g. 0.5:0.99:0.05"
+        ) from error
+    if step <= 0 or stop < start or not (0.0 <= start and stop <= 1.0):
+        raise ValueError(f"--alpha-sweep {text!r}: need 0 <= START <= STOP <= 1 and STEP > 0")
+    count = int(math.floor((stop - start) / step + 1e-9)) + 1
+    return [round(start + i * step, 10) for i in range(count)]
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    return value
+
+
+_INFINITE_WHEN_NULL = (
+    "median_translation_cm",
+    "median_rotation_deg",
+    "translation_error_cm",
+    "rotation_error_deg",
+)
+
+
+def _restore(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {
+            k: (math.inf if v is None and k in _INFINITE_WHEN_NULL else _restore(v))
+            for k, v in value.items()
+        }
+    if isinstance(value, list):
+        return [_restore(v) for v in value]
+    return value
+
+
+def write_json(result: dict, path: str | Path) -> Path:
+    """Writes a result as strict JSON (infinite errors of failed frames become null)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(_jsonable(result), indent=1, allow_nan=False) + "\n")
+    return path
+
+
+def load_results(path: str | Path) -> list[dict]:
+    """Scene results in a JSON file written by :func:`write_json` (one, a sweep or a list)."""
+    path = Path(path)
+    try:
+        data = _restore(json.loads(path.read_text()))
+    except (OSError, json.JSONDecodeError) as error:
+        raise EvaluationError(f"cannot read evaluation results {path}: {error}") from error
+    items = data.get("scenes", [data]) if isinstance(data, dict) else data
+    results = []
+    for item in items:
+        for result in item.get("results", [item]):  # a sweep holds one result per alpha
+            if "summary" not in result or "scene" not in result:
+                raise EvaluationError(f"{path} holds no evaluation result (no scene/summary)")
+            results.append(result)
+    return results

@@ -1,0 +1,248 @@
+"""Evaluation figures as PNG files (matplotlib, imported only when a figure is drawn).
+
+Owns the paper's evaluation figures: localization trajectories (ground truth vs predicted
+camera centres, top and side view), the confidence saliency map (kept keypoints in green over
+the up-sampled confidence map), error histograms with cumulative curves, and the alpha sweep
+(median errors against the confidence ratio alpha). Every function takes NumPy arrays, writes
+one PNG and returns its path; none touches pyplot's global state (``Figure`` + Agg canvas), so
+they are safe in threads and in tests.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+GT_COLOR = "tab:green"  # the paper draws ground truth green and SGL blue
+PRED_COLOR = "tab:blue"
+KEPT_COLOR = "lime"
+
+
+def _figure(**kwargs: Any):
+    try:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+    except ImportError as error:  # plotting is optional: pip install sgl_jax[plot]
+        raise ImportError(
+            "figures need matplotlib: pip install 'sgl_jax[plot]' (or matplotlib>=3.7)"
+        ) from error
+    fig = Figure(**kwargs)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    return path
+
+
+def _view_axes(cam_to_world: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(horizontal_1, horizontal_2, up) unit vectors for the trajectory views.
+
+    Datasets do not agree on which world axis is up, but hand-held and car cameras are held
+    roughly upright, so minus the mean camera y axis (OpenCV: y points down in the image)
+    estimates "up". The horizontal axes are the principal directions of the camera centres in
+    the plane orthogonal to it, so the top view shows the trajectory's widest extent.
+    """
+    up = -cam_to_world[:, :3, 1].mean(axis=0)
+    norm = np.linalg.norm(up)
+    up = up / norm if norm > 1e-6 else np.array([0.0, 0.0, 1.0])
+    centres = cam_to_world[:, :3, 3]
+    flat = centres - centres.mean(axis=0)
+    flat = flat - np.outer(flat @ up, up)
+    helper = np.eye(3)[np.argmin(np.abs(up))]
+    basis = np.linalg.qr(np.stack([up, helper, np.cross(up, helper)], axis=1))[0][:, 1:]
+    if len(centres) > 1:
+        _, _, vt = np.linalg.svd(flat @ basis, full_matrices=False)
+        basis = basis @ vt.T
+    h1, h2 = basis[:, 0], basis[:, 1]
+    return h1, h2, up
+
+
+def plot_trajectory(
+    gt_cam_to_world: np.ndarray,
+    pred_cam_to_world: np.ndarray,
+    success: np.ndarray,
+    path: str | Path,
+    title: str = "",
+) -> Path:
+    """Ground-truth vs predicted camera centres (the paper's "Localization Trajectories").
+
+    gt_cam_to_world, pred_cam_to_world: [N, 4, 4]; success: [N] bool (failed frames are not
+    drawn; their count is in the legend). Left: top view, right: side view. The view is fitted
+    to the ground truth, so wild predictions do not squash it; their count is printed.
+    """
+    gt = np.asarray(gt_cam_to_world, dtype=np.float64)
+    pred = np.asarray(pred_cam_to_world, dtype=np.float64)
+    ok = np.asarray(success, dtype=bool) & np.all(np.isfinite(pred), axis=(1, 2))
+    if (
+        gt.ndim != 3
+        or gt.shape[1:] != (4, 4)
+        or pred.shape != gt.shape
+        or ok.shape != gt[:, 0, 0].shape
+    ):
+        raise ValueError(f"need [N, 4, 4] poses and [N] success, got {gt.shape}, {pred.shape}")
+    h1, h2, up = _view_axes(gt)
+    gt_c = gt[:, :3, 3]
+    pred_c = pred[ok, :3, 3]
+    fig = _figure(figsize=(11, 4.8))
+    views = (
+        ("top view", h1, h2, "horizontal 1 (m)", "horizontal 2 (m)"),
+        ("side view", h1, up, "horizontal 1 (m)", "up (m)"),
+    )
+    for i, (name, a, b, xlabel, ylabel) in enumerate(views):
+        ax = fig.add_subplot(1, 2, i + 1)
+        gx, gy = gt_c @ a, gt_c @ b
+        ax.plot(gx, gy, "-", color=GT_COLOR, lw=1.5, label="ground truth")
+        ax.plot(pred_c @ a, pred_c @ b, ".", color=PRED_COLOR, ms=4, label="SGL (ours)")
+        # A square window around the ground truth keeps metres equal on both axes.
+        half = 0.65 * max(np.ptp(gx), np.ptp(gy), 0.2)
+        mx, my = (gx.min() + gx.max()) / 2, (gy.min() + gy.max()) / 2
+        xlim, ylim = (mx - half, mx + half), (my - half, my + half)
+        ax.set_xlim(*xlim)
+        ax.set_ylim(*ylim)
+        ax.set_aspect("equal", adjustable="box")
+        px, py = pred_c @ a, pred_c @ b
+        outside = int(np.sum((px < xlim[0]) | (px > xlim[1]) | (py < ylim[0]) | (py > ylim[1])))
+        ax.set_title(f"{name}: {outside} predictions outside the view")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+    ax.legend(title=f"{int((~ok).sum())} of {len(ok)} failed", loc="best", fontsize=8)
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)
+
+
+def confidence_image(conf_map: np.ndarray) -> np.ndarray:
+    """The full-resolution confidence ``[8h, 8w]`` of a confidence map ``[h, w, 64]``.
+
+    Channel k of patch (v, u) is the pixel at row 8v + k // 8, column 8u + k % 8 (the
+    geometry module's patch convention), so this is a depth-to-space, not an interpolation.
+    """
+    conf = np.asarray(conf_map, dtype=np.float32)
+    h, w, c = conf.shape
+    p = int(round(c**0.5))
+    if p * p != c:
+        raise ValueError(f"conf_map channels must be a square (64), got {c}")
+    return conf.reshape(h, w, p, p).transpose(0, 2, 1, 3).reshape(h * p, w * p)
+
+
+def plot_saliency(
+    image: np.ndarray,
+    conf_map: np.ndarray,
+    pixels: np.ndarray,
+    mask: np.ndarray,
+    path: str | Path,
+    title: str = "",
+) -> Path:
+    """The paper's "Saliency Map of confidence map": kept keypoints in green.
+
+    image: [H, W, 3] uint8; conf_map: [h, w, 64] (h = H // 8); pixels: [N, 2] (x, y) keypoint
+    centres; mask: [N] bool (kept). Left: the image with the kept keypoints; right: the
+    up-sampled confidence map over a grey copy of the image, with the same keypoints.
+    """
+    image = np.asarray(image)
+    pixels = np.asarray(pixels, dtype=np.float32)
+    mask = np.asarray(mask, dtype=bool)
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"image must be [H, W, 3], got {image.shape}")
+    conf = confidence_image(conf_map)
+    kept = pixels[mask]
+    fig = _figure(figsize=(11, 4.4))
+    ax = fig.add_subplot(1, 2, 1)
+    ax.imshow(image)
+    ax.set_title(f"kept keypoints: {len(kept)} of {len(mask)} patches")
+    ax2 = fig.add_subplot(1, 2, 2)
+    ax2.imshow(image.mean(axis=2), cmap="gray", vmin=0, vmax=255)
+    extent = (0, conf.shape[1], conf.shape[0], 0)  # pixel corners, as geometry.py defines them
+    shown = ax2.imshow(conf, cmap="inferno", alpha=0.6, extent=extent, vmin=0.0, vmax=1.0)
+    ax2.set_xlim(0, image.shape[1])
+    ax2.set_ylim(image.shape[0], 0)
+    ax2.set_title("confidence (8x8 channels to pixels)")
+    fig.colorbar(shown, ax=ax2, fraction=0.035)
+    for axis in (ax, ax2):
+        # Pixel centres are at +0.5; imshow puts pixel i's centre at i, hence the shift.
+        axis.scatter(kept[:, 0] - 0.5, kept[:, 1] - 0.5, s=6, c=KEPT_COLOR, edgecolors="none")
+        axis.set_axis_off()
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)
+
+
+def _finite_for_plot(values: np.ndarray) -> np.ndarray:
+    values = np.asarray(values, dtype=np.float64)
+    return values[np.isfinite(values)]
+
+
+def plot_error_curves(
+    translation_cm: np.ndarray,
+    rotation_deg: np.ndarray,
+    path: str | Path,
+    title: str = "",
+) -> Path:
+    """Histograms (top) and cumulative curves (bottom) of per-frame errors ``[N]``.
+
+    The cumulative curves are fractions of *all* frames, so failures (infinite errors) keep
+    them below 1 rather than vanishing.
+    """
+    fig = _figure(figsize=(10, 7))
+    for col, (values, unit, name) in enumerate(
+        ((translation_cm, "cm", "translation"), (rotation_deg, "deg", "rotation"))
+    ):
+        total = len(np.asarray(values))
+        finite = np.sort(_finite_for_plot(values))
+        hist = fig.add_subplot(2, 2, col + 1)
+        hist.hist(finite, bins=min(50, max(5, len(finite) // 2 or 1)), color=PRED_COLOR)
+        hist.set_xlabel(f"{name} error ({unit})")
+        hist.set_ylabel("frames")
+        hist.set_title(f"{name}: {total - len(finite)} failed of {total}")
+        cdf = fig.add_subplot(2, 2, col + 3)
+        if total:
+            cdf.step(finite, np.arange(1, len(finite) + 1) / total, where="post", color=PRED_COLOR)
+        cdf.set_ylim(0, 1)
+        cdf.set_xlabel(f"{name} error ({unit})")
+        cdf.set_ylabel("fraction of frames below")
+        cdf.grid(alpha=0.3)
+        if len(finite):
+            cdf.set_xscale("log")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_alpha_sweep(
+    alphas: np.ndarray,
+    median_translation_cm: np.ndarray,
+    median_rotation_deg: np.ndarray,
+    path: str | Path,
+    title: str = "",
+) -> Path:
+    """Median errors ``[A]`` against alpha ``[A]`` (the paper's alpha ablation figure).
+
+    As in the paper, rotation (deg) is on the left axis and translation (cm) on the right.
+    Infinite medians (half the frames or more failed) are left out of the lines.
+    """
+    alphas = np.asarray(alphas, dtype=np.float64)
+    t = np.asarray(median_translation_cm, dtype=np.float64)
+    r = np.asarray(median_rotation_deg, dtype=np.float64)
+    fig = _figure(figsize=(6.5, 4.2))
+    ax = fig.add_subplot(1, 1, 1)
+    ok_r, ok_t = np.isfinite(r), np.isfinite(t)
+    ax.plot(alphas[ok_r], r[ok_r], "o-", color="tab:red", label="median rotation (deg)")
+    ax.set_xlabel("confidence ratio alpha")
+    ax.set_ylabel("median rotation error (deg)", color="tab:red")
+    right = ax.twinx()
+    right.plot(alphas[ok_t], t[ok_t], "s--", color=PRED_COLOR, label="median translation (cm)")
+    right.set_ylabel("median translation error (cm)", color=PRED_COLOR)
+    ax.grid(alpha=0.3)
+    handles = ax.get_legend_handles_labels()[0] + right.get_legend_handles_labels()[0]
+    ax.legend(handles=handles, loc="upper center", fontsize=8)
+    failed = int(np.sum(~(ok_r & ok_t)))
+    ax.set_title(title + (f" ({failed} alphas with >= half failed)" if failed else ""))
+    return _save(fig, path)
