@@ -29,6 +29,10 @@ Public API (``bin/eval`` and the end of ``bin/train`` call these)::
     write_json(result: dict, path) / load_results(path) -> list[dict]   (JSON I/O; non-finite
         numbers are written as null and read back as inf)
 
+    load_run(path, overrides=(), dataset=None) -> (SGLParams, Config)   params + run config
+    open_test_frames(name, data_root, config, skip_bad_frames) -> (Scene, FrameList)
+    write_figures(result, frames, params, config, directory) -> list[Path]   (matplotlib)
+
 Failures are never dropped: a failed PnP is a frame with infinite errors; a frame that cannot
 be loaded raises :class:`EvaluationError` naming it, or with ``skip_bad_frames`` is listed
 under ``"skipped"`` (and counted by ``bin/eval``).
@@ -36,6 +40,7 @@ under ``"skipped"`` (and counted by ``bin/eval``).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import queue
@@ -51,6 +56,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
+from sgl_jax import config as config_lib
 from sgl_jax import keypoints, metrics, model, pnp
 from sgl_jax.config import Config
 from sgl_jax.model import SGLParams
@@ -437,3 +443,137 @@ def load_results(path: str | Path) -> list[dict]:
                 raise EvaluationError(f"{path} holds no evaluation result (no scene/summary)")
             results.append(result)
     return results
+
+
+RUN_CONFIG_FILE = "config.json"  # the training run's Config, written by bin/train
+
+
+def load_run(
+    path: str | Path, overrides: Sequence[str] = (), dataset: str | None = None
+) -> tuple[SGLParams, Config]:
+    """Params (``sgl_jax.load``) and the Config to evaluate them with.
+
+    The Config is ``<path>/config.json`` when the training run wrote one, else the paper
+    preset of ``dataset``; its model section must equal the checkpoint's (else
+    :class:`EvaluationError` naming the differing fields), then ``overrides`` (``key=value``)
+    apply.
+    """
+    from sgl_jax import api  # the api module imports this one's siblings; keep import order
+
+    path = Path(path)
+    if not path.exists():
+        raise EvaluationError(f"workdir {path} does not exist")
+    try:
+        params = api.load(path)
+    except Exception as error:  # noqa: BLE001 - orbax raises many types; all mean "unusable"
+        raise EvaluationError(
+            f"cannot load params from {path}: {type(error).__name__}: {error}"
+        ) from error
+    run_config = path / RUN_CONFIG_FILE
+    if run_config.exists():
+        try:
+            config = config_lib.load_json(Config, run_config)
+        except (ValueError, TypeError, KeyError) as error:
+            raise EvaluationError(f"{run_config} is not a valid config: {error}") from error
+        if config.model != params.config:
+            differing = [
+                f"{f.name}: config {getattr(config.model, f.name)!r}, "
+                f"checkpoint {getattr(params.config, f.name)!r}"
+                for f in dataclasses.fields(config.model)
+                if getattr(config.model, f.name) != getattr(params.config, f.name)
+            ]
+            raise EvaluationError(
+                f"checkpoint in {path} does not match {run_config}: " + "; ".join(differing)
+            )
+    else:
+        config = config_lib.load_preset(dataset or "7scenes", "paper")
+    config = dataclasses.replace(config, model=params.config)
+    return params, config_lib.override(config, list(overrides))
+
+
+def open_test_frames(
+    name: str, data_root: str | Path | None, config: Config, skip_bad_frames: bool
+) -> tuple[Any, Sequence]:
+    """(Scene, its test FrameList); a missing scene or test split is an EvaluationError."""
+    from sgl_jax import data
+
+    try:
+        scene = data.open_scene(
+            name, data_root, config=config.data, skip_bad_frames=skip_bad_frames
+        )
+    except (FileNotFoundError, ValueError) as error:  # DataError is a ValueError
+        raise EvaluationError(f"cannot open scene {name!r}: {error}") from error
+    return scene, _frames_of(scene)
+
+
+def write_figures(
+    result: dict,
+    frames: Sequence,
+    params: SGLParams,
+    config: Config,
+    directory: str | Path,
+) -> list[Path]:
+    """Trajectory, error curves and ``config.eval.saliency_frames`` saliency maps as PNGs.
+
+    ``result`` is an :func:`evaluate_scene` output; the saliency maps re-run ``predict`` on
+    evenly spaced evaluated frames (at the result's alpha) for their confidence maps.
+    """
+    from sgl_jax import api, figures
+
+    directory = Path(directory)
+    scene, per_frame = result["scene"], result["frames"]
+    if not per_frame:
+        return []
+    tag = f"{scene} (alpha {result['alpha']:.2f})"
+    paths = [
+        figures.plot_trajectory(
+            np.array([r["gt_cam_to_world"] for r in per_frame]),
+            np.array([r["cam_to_world"] for r in per_frame]),
+            np.array([r["success"] for r in per_frame]),
+            directory / f"{_file_stem(scene)}_trajectory.png",
+            title=f"{tag}: ground truth (green) vs predicted (blue) camera centres",
+        ),
+        figures.plot_error_curves(
+            np.array([r["translation_error_cm"] for r in per_frame]),
+            np.array([r["rotation_error_deg"] for r in per_frame]),
+            directory / f"{_file_stem(scene)}_errors.png",
+            title=f"{tag}: per-frame errors",
+        ),
+    ]
+    count = min(config.eval.saliency_frames, len(per_frame))
+    picks = np.linspace(0, len(per_frame) - 1, count).round().astype(int) if count else []
+    for pick in picks:
+        record = per_frame[pick]
+        frame = frames[record["index"]]
+        prediction = api.predict(
+            params, frame.image, frame.K, alpha=result["alpha"], pnp_config=config.pnp
+        )
+        paths.append(
+            figures.plot_saliency(
+                frame.image,
+                np.asarray(prediction.conf_map),
+                np.asarray(prediction.pixels),
+                np.asarray(prediction.mask),
+                directory / f"{_file_stem(scene)}_saliency_{record['index']:05d}.png",
+                title=f"{tag}: {record['name']}",
+            )
+        )
+    return paths
+
+
+def write_sweep_figure(sweep: dict, directory: str | Path) -> Path:
+    """The alpha-sweep plot (median errors against alpha) of a :func:`sweep_alpha` output."""
+    from sgl_jax import figures
+
+    summaries = [r["summary"] for r in sweep["results"]]
+    return figures.plot_alpha_sweep(
+        np.array(sweep["alphas"]),
+        np.array([s["median_translation_cm"] for s in summaries]),
+        np.array([s["median_rotation_deg"] for s in summaries]),
+        Path(directory) / f"{_file_stem(sweep['scene'])}_alpha_sweep.png",
+        title=f"{sweep['scene']}: median errors vs confidence ratio alpha",
+    )
+
+
+def _file_stem(scene: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in scene.strip("/")) or "scene"
