@@ -85,6 +85,13 @@ class LossConfig:
     max_depth_m: float = 1000.0
     target_depth_m: float = 10.0  # depth of the fallback point for invalid predictions
     pose_refine_steps: int = 5  # Gauss-Newton steps of the differentiable pose
+    repro_soft_clamp_px: float = 10.0  # valid reprojection errors above this grow as sqrt
+    confidence_eps: float = 1e-4  # BCE clips Conf to [eps, 1 - eps]
+    use_depth: bool = True  # False: reprojection loss even for frames that have depth
+    metric_inlier_px: float = 10.0  # logged fraction of patches reprojecting within this
+    pose_huber_px: float = 3.0  # Huber threshold of the differentiable pose refinement
+    pose_damping: float = 1e-4  # LM damping lambda * diag(H) of the pose refinement
+    ba_consistency_weight: float = 1.0  # weight (per metre) of the track-consistency term
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,0 +1,274 @@
+"""Training losses: stage 1 (scene coordinates and confidence) and stage 2 (L_angle, L_trans,
+L_BA, L_all of the paper's section "Bundle Adjustment Training").
+
+Every function is pure, jit- and vmap-able and works on fixed shapes with masks. Per-image
+functions take one image's arrays; ``batch_*`` / :func:`stage1_loss` vmap them over a batch and
+average over images. Interpretations of the paper are listed in ``docs/design/losses.md``.
+
+Shapes (one image, ``h = H / 8``, ``w = W / 8``): ``coords [h, w, 3]`` predicted world point per
+patch, ``conf [h, w, 64]`` per-pixel confidence, ``coords_gt [h, w, 64, 3]`` and
+``valid [h, w, 64]`` depth targets, ``K [3, 3]``, ``cam_to_world [4, 4]``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import chex
+import jax
+import jax.numpy as jnp
+
+from sgl_jax import geometry
+from sgl_jax.config import PAPER_PATCH_SIZE, LossConfig
+
+Array = jax.Array
+DEFAULT_CONFIG = LossConfig()
+
+
+# ----------------------------------------------------------------------------- robust helpers
+
+
+def safe_norm(x: Array, axis: int = -1) -> Array:
+    """Euclidean norm over ``axis`` whose gradient is 0 (not NaN) at the zero vector."""
+    sq = jnp.sum(x * x, axis=axis)
+    positive = sq > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+
+
+def soft_clamp(err: Array, clamp: float) -> Array:
+    """``err`` below ``clamp``, ``sqrt(clamp * err)`` above (DSAC*'s robust tail).
+
+    Continuous at ``clamp`` and still growing, so far-off predictions keep a (shrinking)
+    gradient instead of none as with a hard clamp.
+    """
+    return jnp.where(err <= clamp, err, jnp.sqrt(clamp * jnp.maximum(err, clamp)))
+
+
+def masked_mean(values: Array, mask: Array) -> Array:
+    """Mean of ``values`` where ``mask``; 0 when the mask is empty."""
+    mask = mask.astype(values.dtype)
+    return jnp.sum(values * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+
+
+def masked_median(values: Array, mask: Array) -> Array:
+    """Lower median of ``values`` where ``mask``; 0 if the mask is empty.
+
+    Fixed shape: masked-out entries are sorted to the end rather than removed.
+    """
+    flat = jnp.where(mask, values, jnp.inf).ravel()
+    count = jnp.sum(mask)
+    middle = jnp.sort(flat)[jnp.maximum(count - 1, 0) // 2]
+    return jnp.where(count > 0, middle, 0.0)
+
+
+def _take_channel(values: Array, index: Array) -> Array:
+    """``values[..., index]`` for ``values [h, w, C]`` and ``index [h, w]``."""
+    return jnp.take_along_axis(values, index[..., None], axis=-1)[..., 0]
+
+
+# ----------------------------------------------------------------------------- per-patch errors
+
+
+def nearest_target_error(coords: Array, coords_gt: Array, valid: Array) -> tuple[Array, Array]:
+    """Distance (m) from each patch's point to the nearest valid target of its patch.
+
+    Args:
+        coords: [h, w, 3] predicted world points.
+        coords_gt: [h, w, 64, 3] target world point of every pixel.
+        valid: [h, w, 64] bool, pixels with a target.
+    Returns:
+        err [h, w] (differentiable w.r.t. ``coords``; the choice of target is constant) and
+        has_target [h, w] bool (patches with at least one valid pixel).
+    """
+    coords = jnp.asarray(coords)
+    chex.assert_rank([coords, coords_gt, valid], [3, 4, 3])
+    # Invalid targets may hold anything (NaN included); zero them so no NaN reaches a gradient.
+    targets = jnp.where(valid[..., None], coords_gt, 0.0)
+    dist = safe_norm(coords[:, :, None, :] - targets)
+    choice = jnp.argmin(jnp.where(valid, jax.lax.stop_gradient(dist), jnp.inf), axis=-1)
+    return _take_channel(dist, choice), jnp.any(valid, axis=-1)
+
+
+def patch_reprojection_errors(coords: Array, K: Array, cam_to_world: Array) -> tuple[Array, Array]:
+    """Reprojection errors (px) of each patch's point to each of its 64 pixel centres.
+
+    Args:
+        coords: [h, w, 3] predicted world points.
+        K: [3, 3] intrinsics; cam_to_world: [4, 4] ground-truth pose.
+    Returns:
+        errors [h, w, 64] (channel k = pixel (row k // 8, col k % 8) of the patch) and the
+        camera-frame points [h, w, 3] under the ground-truth pose.
+    """
+    coords = jnp.asarray(coords)
+    chex.assert_shape(K, (3, 3))
+    chex.assert_shape(cam_to_world, (4, 4))
+    R, t = geometry.world_to_cam_from_matrix(jnp.asarray(cam_to_world, coords.dtype))
+    points_cam = geometry.transform(R, t, coords)
+    pixels = geometry.project(K, points_cam)
+    h, w = coords.shape[:2]
+    centers = geometry.patch_pixel_centers(h, w, PAPER_PATCH_SIZE).astype(coords.dtype)
+    return safe_norm(pixels[:, :, None, :] - centers), points_cam
+
+
+# ----------------------------------------------------------------------------- stage-1 terms
+
+
+def _coordinate_terms(coords, coords_gt, valid, config: LossConfig):
+    err, has_target = nearest_target_error(coords, coords_gt, valid)
+    loss = masked_mean(soft_clamp(err, config.coord_clamp_m), has_target)
+    return loss, err, has_target
+
+
+def _reprojection_terms(coords, K, cam_to_world, config: LossConfig):
+    coords = jnp.asarray(coords)
+    errors, points_cam = patch_reprojection_errors(coords, K, cam_to_world)
+    nearest = _take_channel(errors, jnp.argmin(jax.lax.stop_gradient(errors), axis=-1))
+    depth = points_cam[..., 2]
+    ok = (
+        (depth >= config.min_depth_m)
+        & (depth <= config.max_depth_m)
+        & (nearest < config.repro_clamp_px)
+    )
+    h, w = coords.shape[:2]
+    half = PAPER_PATCH_SIZE / 2.0
+    centre = (geometry.patch_origins(h, w, PAPER_PATCH_SIZE) + half).astype(coords.dtype)
+    fallback = geometry.backproject(
+        K.astype(coords.dtype), centre, jnp.full((h, w), config.target_depth_m, coords.dtype)
+    )
+    pull = jnp.sum(jnp.abs(points_cam - fallback), axis=-1)
+    per_patch = jnp.where(ok, soft_clamp(nearest, config.repro_soft_clamp_px), pull)
+    return jnp.mean(per_patch), errors, nearest, ok
+
+
+def _confidence_terms(conf, errors, config: LossConfig):
+    target = jnp.exp(-jnp.square(jax.lax.stop_gradient(errors) / config.sigma_px))
+    eps = config.confidence_eps
+    # Straight-through clip: the value is clipped for the logs, the gradient still reaches
+    # conf at 0 (where the model's BReLU-1 sits) instead of being cut by the clip.
+    prob = conf + jax.lax.stop_gradient(jnp.clip(conf, eps, 1.0 - eps) - conf)
+    bce = -(target * jnp.log(prob) + (1.0 - target) * jnp.log1p(-prob))
+    return jnp.mean(bce)
+
+
+def coordinate_loss(
+    coords: Array, coords_gt: Array, valid: Array, config: LossConfig = DEFAULT_CONFIG
+) -> Array:
+    """Depth-supervised loss []: mean over patches with a target of the soft-clamped distance
+    (m) to the nearest valid target pixel of the patch. Shapes as in the module docstring."""
+    return _coordinate_terms(coords, coords_gt, valid, config)[0]
+
+
+def reprojection_loss(
+    coords: Array, K: Array, cam_to_world: Array, config: LossConfig = DEFAULT_CONFIG
+) -> Array:
+    """Depth-free loss [] (DSAC*-style), mean over all patches.
+
+    A patch's point is *valid* when its ground-truth-camera depth lies in
+    [min_depth_m, max_depth_m] and its reprojection error to the nearest pixel centre of its
+    patch is below repro_clamp_px; valid points pay the soft-clamped error (px), invalid ones
+    the L1 distance (m, camera frame) to the point at target_depth_m on the patch-centre ray.
+    """
+    return _reprojection_terms(coords, K, cam_to_world, config)[0]
+
+
+def confidence_loss(
+    coords: Array, conf: Array, K: Array, cam_to_world: Array, config: LossConfig = DEFAULT_CONFIG
+) -> Array:
+    """Binary cross-entropy [] of ``conf [h, w, 64]`` against exp(-(r_k / sigma_px)^2), r_k the
+    reprojection error (px, constant) of the patch's point to its pixel k; mean over patches
+    and channels (unweighted; :func:`stage1_loss` applies confidence_weight)."""
+    chex.assert_equal_shape_prefix([coords, conf], 2)
+    chex.assert_axis_dimension(conf, 2, PAPER_PATCH_SIZE * PAPER_PATCH_SIZE)
+    errors, _ = patch_reprojection_errors(coords, K, cam_to_world)
+    return _confidence_terms(conf, errors, config)
+
+
+def batch_coordinate_loss(coords, coords_gt, valid, config: LossConfig = DEFAULT_CONFIG) -> Array:
+    """:func:`coordinate_loss` on a batch ([B, ...] inputs), mean over images."""
+    return jnp.mean(jax.vmap(lambda *a: coordinate_loss(*a, config))(coords, coords_gt, valid))
+
+
+def batch_reprojection_loss(coords, K, cam_to_world, config: LossConfig = DEFAULT_CONFIG) -> Array:
+    """:func:`reprojection_loss` on a batch ([B, ...] inputs), mean over images."""
+    return jnp.mean(jax.vmap(lambda *a: reprojection_loss(*a, config))(coords, K, cam_to_world))
+
+
+def batch_confidence_loss(
+    coords, conf, K, cam_to_world, config: LossConfig = DEFAULT_CONFIG
+) -> Array:
+    """:func:`confidence_loss` on a batch ([B, ...] inputs), mean over images."""
+    fn = jax.vmap(lambda *a: confidence_loss(*a, config))
+    return jnp.mean(fn(coords, conf, K, cam_to_world))
+
+
+def _stage1_image(coords, conf, coords_gt, valid, K, cam_to_world, has_depth, config):
+    coord_loss, coord_err, has_target = _coordinate_terms(coords, coords_gt, valid, config)
+    repro_loss, errors, nearest, repro_ok = _reprojection_terms(coords, K, cam_to_world, config)
+    conf_loss = _confidence_terms(conf, errors, config)
+    use_depth = jnp.logical_and(has_depth, config.use_depth)
+    scene_loss = jnp.where(use_depth, coord_loss, repro_loss)
+    return {
+        "loss": scene_loss + config.confidence_weight * conf_loss,
+        "coord_loss": coord_loss,
+        "repro_loss": repro_loss,
+        "conf_loss": conf_loss,
+        "use_depth": use_depth,
+        "coord_err": coord_err,
+        "coord_mask": jnp.logical_and(has_target, has_depth),
+        "repro_inlier": nearest < config.metric_inlier_px,
+        "repro_valid": repro_ok,
+    }
+
+
+def stage1_loss(
+    pred: Any, batch: Mapping[str, Array], config: LossConfig = DEFAULT_CONFIG
+) -> tuple[Array, dict[str, Array]]:
+    """The stage-1 training loss and logging metrics of a batch.
+
+    Args:
+        pred: ``(coords [B, h, w, 3], conf [B, h, w, 64])`` as returned by ``model.apply``
+            (a mapping with keys "coords" and "conf" is accepted too).
+        batch: the pipeline's dict; uses "K" [B, 3, 3], "cam_to_world" [B, 4, 4],
+            "coords" [B, h, w, 64, 3], "valid" [B, h, w, 64], "has_depth" [B] bool.
+        config: the LossConfig.
+    Returns:
+        (loss [], metrics): per image the coordinate loss where it has depth (and
+        config.use_depth), else the reprojection loss, plus confidence_weight x the confidence
+        loss; mean over images. Metrics (scalars): loss, coord_loss / repro_loss (means over
+        the images that use them), conf_loss, coord_err_cm_mean / coord_err_cm_median (over
+        patches with a depth target), repro_inlier_frac (patches whose point reprojects within
+        metric_inlier_px of its patch), repro_valid_frac (DSAC* validity), depth_frac.
+    """
+    if isinstance(pred, Mapping):
+        coords, conf = pred["coords"], pred["conf"]
+    else:
+        coords, conf = pred
+    chex.assert_rank([coords, conf], 4)
+    chex.assert_equal_shape_prefix([coords, conf, batch["coords"], batch["valid"]], 3)
+    chex.assert_shape(batch["K"], (coords.shape[0], 3, 3))
+    chex.assert_shape(batch["cam_to_world"], (coords.shape[0], 4, 4))
+    dtype = coords.dtype
+    terms = jax.vmap(lambda *a: _stage1_image(*a, config))(
+        coords,
+        conf,
+        jnp.asarray(batch["coords"], dtype),
+        jnp.asarray(batch["valid"], bool),
+        jnp.asarray(batch["K"], dtype),
+        jnp.asarray(batch["cam_to_world"], dtype),
+        jnp.asarray(batch["has_depth"], bool),
+    )
+    loss = jnp.mean(terms["loss"])
+    use_depth = terms["use_depth"]
+    metrics = {
+        "loss": loss,
+        "coord_loss": masked_mean(terms["coord_loss"], use_depth),
+        "repro_loss": masked_mean(terms["repro_loss"], ~use_depth),
+        "conf_loss": jnp.mean(terms["conf_loss"]),
+        "coord_err_cm_mean": 100.0 * masked_mean(terms["coord_err"], terms["coord_mask"]),
+        "coord_err_cm_median": 100.0 * masked_median(terms["coord_err"], terms["coord_mask"]),
+        "repro_inlier_frac": jnp.mean(terms["repro_inlier"].astype(dtype)),
+        "repro_valid_frac": jnp.mean(terms["repro_valid"].astype(dtype)),
+        "depth_frac": jnp.mean(use_depth.astype(dtype)),
+    }
+    return loss, metrics
