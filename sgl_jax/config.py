@@ -36,6 +36,9 @@ class ModelConfig:
     dtype: str = "float32"  # compute dtype: "float32" or "bfloat16"; params stay float32
     input_mean: float = 0.45  # images are scaled to [0, 1], then (x - mean) / std
     input_std: float = 0.25
+    brelu_leak: float = 0.01  # BReLU-1 gradient slope outside [0, 1) (forward still clips)
+    conf_init_bias: float = 0.5  # bias of the last refinement conv: initial Conf ~ 0.5
+    coord_init_scale: float = 0.01  # final coord conv starts at this x LeCun std
 
     def __post_init__(self) -> None:
         if self.patch_size != PAPER_PATCH_SIZE:
@@ -108,6 +111,9 @@ class DataConfig:
     aug_saturation: float = 0.1
     prefetch: int = 2
     skip_bad_frames: bool = False
+    cambridge_short_side: int = 480  # Cambridge images are rescaled to this short side (px)
+    augment: bool = True  # training batches get random scale/rotation/colour jitter
+    loader_threads: int = 2  # frames decoded in parallel by the prefetch thread
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,6 +131,12 @@ class TrainConfig:
     keep_checkpoints: int = 3
     log_every: int = 50
     seed: int = 0
+    weight_decay: float = 0.0  # AdamW decoupled weight decay
+    final_lr_fraction: float = 0.05  # cosine decay ends at this fraction of the peak rate
+    stage2_warmup_steps: int = 20
+    grad_clip_norm: float = 10.0  # global-norm gradient clipping
+    stage2_regularizer_weight: float = 1.0  # weight of the stage-1 loss inside stage 2
+    stage2_pnp: str = "host"  # initial pose of stage 2: "host" (split step) or "callback"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,6 +153,8 @@ class BundleConfig:
     fundamental_threshold_px: float = 1.0  # USAC_MAGSAC epipolar inlier threshold
     fundamental_confidence: float = 0.999
     fundamental_iterations: int = 10_000
+    homography_threshold_px: float = 2.0  # USAC_MAGSAC homography inlier threshold
+    planar_inlier_ratio: float = 0.8  # H inliers >= this x F inliers: keep H's (COLMAP)
     min_matches: int = 15  # a pair with fewer verified matches keeps none
     max_tracks: int = 1024  # T: rows of a bundle's fixed-shape match table
     snap_to_keypoints: bool = True  # paper's pixel-wise matches: observation at SGL's keypoint

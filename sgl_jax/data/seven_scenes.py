@@ -1,0 +1,207 @@
+"""Microsoft 7-Scenes layout: split files, frames, poses and depth re-registration.
+
+``<scene>/TrainSplit.txt`` and ``TestSplit.txt`` name sequences (``sequence1`` -> ``seq-01``);
+each sequence folder holds ``frame-NNNNNN.color.png`` (or ``.color.jpg``),
+``frame-NNNNNN.depth.png`` (uint16 mm; 0 and 65535 invalid) and ``frame-NNNNNN.pose.txt``
+(camera-to-world). The raw depth comes from the depth camera (focal 585 at 640x480), so it is
+re-registered into the colour camera (focal 525) by back-projection, projection and a
+nearest-depth z-buffer; ``depth_dir`` instead reads depth already rendered in the colour camera.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from sgl_jax.data.records import (
+    DataError,
+    Frame,
+    FrameList,
+    Problems,
+    read_color,
+    read_depth_mm,
+    read_pose,
+)
+from sgl_jax.geometry import PIXEL_CENTER_OFFSET, intrinsics
+
+# The published calibration, stated for 640x480 images; other sizes scale it.
+REFERENCE_SIZE = (640, 480)
+COLOR_FOCAL = 525.0
+DEPTH_FOCAL = 585.0
+PRINCIPAL_POINT = (320.0, 240.0)
+
+SPLIT_FILES = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}
+COLOR_SUFFIXES = (".color.png", ".color.jpg")
+_SPLIT_LINE = re.compile(r"^sequence(\d+)$", re.IGNORECASE)
+_FRAME_FILE = re.compile(r"^(frame-\d+)\.color\.(png|jpg)$")
+
+
+def camera_intrinsics(size: tuple[int, int], focal: float = COLOR_FOCAL) -> np.ndarray:
+    """K [3, 3] float64 of a 7-Scenes camera with ``focal`` (at 640x480) for an image (W, H)."""
+    sx, sy = size[0] / REFERENCE_SIZE[0], size[1] / REFERENCE_SIZE[1]
+    return intrinsics(focal * sx, focal * sy, PRINCIPAL_POINT[0] * sx, PRINCIPAL_POINT[1] * sy)
+
+
+def register_depth(
+    depth: np.ndarray, K_depth: np.ndarray, K_color: np.ndarray, color_size: tuple[int, int]
+) -> np.ndarray:
+    """Depth [H, W] float32 in the colour camera of raw depth [Hd, Wd] (metres, 0 = invalid).
+
+    Both cameras share centre and orientation (7-Scenes' convention); each valid depth pixel
+    centre is back-projected with ``K_depth``, projected with ``K_color`` and written to the
+    colour pixel containing it; where several land in one pixel the nearest depth wins.
+    """
+    rows, cols = np.nonzero(depth > 0)
+    z = depth[rows, cols].astype(np.float64)
+    pixels = np.stack([cols, rows, np.ones_like(cols)], axis=0).astype(np.float64)
+    pixels[:2] += PIXEL_CENTER_OFFSET
+    # z cancels between back-projection and projection, so the map is the homography
+    # K_color K_depth^-1 applied to pixel centres; depth values are unchanged.
+    mapped = (K_color @ np.linalg.inv(K_depth)) @ pixels
+    x = np.floor(mapped[0] / mapped[2]).astype(np.int64)
+    y = np.floor(mapped[1] / mapped[2]).astype(np.int64)
+    width, height = color_size
+    inside = (x >= 0) & (x < width) & (y >= 0) & (y < height)
+    out = np.full(height * width, np.inf)
+    np.minimum.at(out, y[inside] * width + x[inside], z[inside])
+    out[np.isinf(out)] = 0.0
+    return out.reshape(height, width).astype(np.float32)
+
+
+def parse_split_file(path: Path, problems: Problems) -> list[int]:
+    """Sequence numbers of a split file (``sequence1`` lines); bad lines are reported."""
+    try:
+        lines = path.read_text().splitlines()
+    except FileNotFoundError:
+        raise DataError(path, "split file is missing") from None
+    sequences = []
+    for number, line in enumerate(lines, start=1):
+        text = line.strip()
+        if not text:
+            continue
+        match = _SPLIT_LINE.match(text)
+        if match is None:
+            problems.report(DataError(path, f"line {number}: expected 'sequenceN', got {text!r}"))
+            continue
+        sequences.append(int(match.group(1)))
+    if not sequences:
+        raise DataError(path, "split file names no sequences")
+    return sequences
+
+
+def _depth_candidates(depth_dir: Path, sequence: str, stem: str) -> list[Path]:
+    return [
+        depth_dir / sequence / f"{stem}.depth.png",
+        depth_dir / f"{sequence}-{stem}.depth.png",
+    ]
+
+
+class _SevenScenesSplit:
+    """File lists of one split; ``load(i)`` reads frame i."""
+
+    def __init__(self, root: Path, which: str, depth_dir: Path | None, problems: Problems) -> None:
+        self.depth_dir = depth_dir
+        self.names: list[str] = []
+        self.colors: list[Path] = []
+        self.depths: list[Path] = []
+        poses = []
+        for number in parse_split_file(root / SPLIT_FILES[which], problems):
+            sequence = f"seq-{number:02d}"
+            folder = root / sequence
+            if not folder.is_dir():
+                problems.report(
+                    DataError(folder, f"sequence folder named by {SPLIT_FILES[which]} is missing")
+                )
+                continue
+            frames = sorted(
+                (m.group(1), folder / m.group(0))
+                for m in map(_FRAME_FILE.match, (p.name for p in folder.iterdir()))
+                if m is not None
+            )
+            if not frames:
+                problems.report(DataError(folder, "no frame-NNNNNN.color.png/.jpg files"))
+            for stem, color in frames:
+                try:
+                    pose = read_pose(folder / f"{stem}.pose.txt")
+                    depth = self._depth_path(folder, sequence, stem)
+                except DataError as error:
+                    problems.report(error)
+                    continue
+                self.names.append(f"{sequence}/{stem}")
+                self.colors.append(color)
+                self.depths.append(depth)
+                poses.append(pose)
+        if not self.names:
+            raise DataError(root / SPLIT_FILES[which], "no usable frames in this split")
+        self.cam_to_world = np.stack(poses)
+        self.image_size = _image_size(self.colors[0])
+        self.K_color = camera_intrinsics(self.image_size, COLOR_FOCAL)
+
+    def _depth_path(self, folder: Path, sequence: str, stem: str) -> Path:
+        if self.depth_dir is None:
+            path = folder / f"{stem}.depth.png"
+            if not path.is_file():
+                raise DataError(path, "depth file is missing")
+            return path
+        candidates = _depth_candidates(self.depth_dir, sequence, stem)
+        for path in candidates:
+            if path.is_file():
+                return path
+        raise DataError(
+            candidates[0], f"no colour-camera depth; looked for {[str(p) for p in candidates]}"
+        )
+
+    def load(self, index: int) -> Frame:
+        image = read_color(self.colors[index], self.image_size)
+        if self.depth_dir is not None:
+            depth = read_depth_mm(self.depths[index], self.image_size)
+        else:
+            raw = read_depth_mm(self.depths[index])
+            depth_size = (raw.shape[1], raw.shape[0])
+            if depth_size != self.image_size:
+                raise DataError(
+                    self.depths[index],
+                    f"wrong size {depth_size[0]}x{depth_size[1]}, expected the colour size "
+                    f"{self.image_size[0]}x{self.image_size[1]}",
+                )
+            K_depth = camera_intrinsics(depth_size, DEPTH_FOCAL)
+            depth = register_depth(raw, K_depth, self.K_color, self.image_size)
+        return Frame(
+            image=image,
+            K=self.K_color.copy(),
+            cam_to_world=self.cam_to_world[index].copy(),
+            depth=depth,
+            name=self.names[index],
+        )
+
+
+def _image_size(path: Path) -> tuple[int, int]:
+    image = read_color(path)
+    return image.shape[1], image.shape[0]
+
+
+def is_seven_scenes(root: Path) -> bool:
+    return (root / SPLIT_FILES["train"]).is_file() or (root / SPLIT_FILES["test"]).is_file()
+
+
+def open_seven_scenes(
+    root: Path, problems: Problems, depth_dir: str | Path | None = None
+) -> dict[str, FrameList]:
+    """Both splits of a 7-Scenes scene folder as lazily loaded :class:`FrameList` s."""
+    depth_path = None if depth_dir is None else Path(depth_dir)
+    if depth_path is not None and not depth_path.is_dir():
+        raise DataError(depth_path, "depth_dir is not a folder")
+    splits = {}
+    for which in SPLIT_FILES:
+        split = _SevenScenesSplit(root, which, depth_path, problems)
+        splits[which] = FrameList(
+            names=split.names,
+            cam_to_world=split.cam_to_world,
+            intrinsics=np.broadcast_to(split.K_color, (len(split.names), 3, 3)),
+            load=split.load,
+            image_size=split.image_size,
+            has_depth=True,
+        )
+    return splits

@@ -1,0 +1,561 @@
+"""A synthetic indoor scene, ray cast in NumPy and written in the exact 7-Scenes layout.
+
+A box-shaped room (textured walls and floor, a texture-poor ceiling) with box furniture is
+rendered along smooth hand-held-like trajectories: train and test sequences on different
+paths through the same space, with per-sequence lighting, per-frame exposure changes, sensor
+noise and motion blur. Depth is rendered in the 7-Scenes depth camera (focal 585 at 640x480,
+same centre and orientation as the colour camera), with sensor-like holes (0 at grazing
+angles, 65535 in random blobs), so the 7-Scenes loader's re-registration is exercised.
+Everything is a pure function of the config and the seed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from sgl_jax.data.seven_scenes import COLOR_FOCAL, DEPTH_FOCAL, SPLIT_FILES, camera_intrinsics
+from sgl_jax.geometry import PIXEL_CENTER_OFFSET
+
+_UP = np.array([0.0, 0.0, 1.0])  # the room's world frame has z up
+
+
+@dataclasses.dataclass(frozen=True)
+class SyntheticSceneConfig:
+    """Size and realism knobs of the synthetic scene (a dataset description, not a run)."""
+
+    width: int = 160
+    height: int = 120
+    train_sequences: int = 3
+    train_frames: int = 100  # per sequence
+    test_sequences: int = 1
+    test_frames: int = 60  # per sequence
+    room_size: tuple[float, float, float] = (4.0, 3.5, 2.6)  # metres (x, y, z up)
+    texels_per_metre: float = 160.0
+    color_noise_std: float = 2.0  # grey levels
+    depth_noise_std_m: float = 0.001  # at 1 m; grows with depth squared like structured light
+    depth_hole_fraction: float = 0.02  # random 8x8 px blobs of invalid raw depth
+    grazing_cos: float = 0.15  # raw depth is 0 where |cos(incidence)| is below this
+    max_depth_m: float = 4.0  # raw depth is 0 beyond the sensor's range
+    motion_blur: float = 0.25  # blur length as a fraction of the image motion between frames
+    exposure_variation: float = 0.2  # relative amplitude of the per-frame exposure drift
+    jitter_m: float = 0.02  # amplitude of the hand-held position wobble
+
+
+PRESETS = {
+    "small": SyntheticSceneConfig(),
+    "full": SyntheticSceneConfig(
+        width=640, height=480, train_frames=200, test_frames=100, texels_per_metre=320.0
+    ),
+}
+
+# Furniture as axis-aligned boxes (lo, hi) in metres, kept clear of the camera paths.
+_BOXES = np.array(
+    [
+        [[2.6, 2.3, 0.0], [3.6, 3.2, 0.75]],  # table
+        [[0.1, 0.2, 0.0], [0.6, 1.2, 1.9]],  # cabinet
+        [[1.2, 3.1, 0.0], [2.4, 3.45, 1.6]],  # shelf
+        [[1.5, 1.3, 0.0], [2.3, 1.9, 0.45]],  # low table in the middle
+        [[3.5, 0.1, 0.0], [3.9, 0.5, 2.6]],  # pillar (texture-poor)
+        [[0.8, 2.6, 0.0], [1.3, 3.0, 0.9]],  # chest
+    ]
+)
+_POOR_BOXES = (4,)
+_CEILING_FACE = 5  # room face id 2 * axis + side for z, hi side
+_LIGHTS = np.array([[1.2, 1.2, 2.4], [3.0, 2.5, 2.4]])
+_AMBIENT = 0.3
+_LIGHT_FALLOFF_M = 3.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Room:
+    """Geometry and textures. Face f: room faces 0..5 (2 * axis + side), box b: 6 + 6b + ...
+
+    atlas [Ha, Wa, 3] uint8 holds every face's texture; per face [F]: row0, col0, rows, cols
+    (its block in the atlas), u_axis, v_axis (world axes along columns / rows), origin [F, 3]
+    (world point of texel (0, 0)), normal [F, 3] (facing into the free space).
+    """
+
+    size: np.ndarray
+    boxes: np.ndarray
+    atlas: np.ndarray
+    row0: np.ndarray
+    col0: np.ndarray
+    rows: np.ndarray
+    cols: np.ndarray
+    u_axis: np.ndarray
+    v_axis: np.ndarray
+    origin: np.ndarray
+    normal: np.ndarray
+    texels_per_metre: float
+
+
+def _faces(
+    size: np.ndarray, boxes: np.ndarray
+) -> list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]:
+    """(axis, lo corner, hi corner, inward normal) of every face, in face-id order."""
+    faces = []
+    for lo, hi, sign in [(np.zeros(3), size, 1.0)] + [(b[0], b[1], -1.0) for b in boxes]:
+        for axis in range(3):
+            for side in range(2):
+                corner_lo, corner_hi = lo.copy(), hi.copy()
+                plane = hi[axis] if side else lo[axis]
+                corner_lo[axis] = corner_hi[axis] = plane
+                normal = np.zeros(3)
+                # room faces face inwards (+ at lo), box faces outwards (- at lo)
+                normal[axis] = sign * (-1.0 if side else 1.0)
+                faces.append((axis, corner_lo, corner_hi, normal))
+    return faces
+
+
+def _texture(rng: np.random.Generator, rows: int, cols: int, tpm: float, poor: bool) -> np.ndarray:
+    """A [rows, cols, 3] uint8 texture: multi-octave colour noise plus sharp random stickers."""
+    base = rng.uniform(50, 205, size=3).astype(np.float32)
+    if poor:
+        texture = base + rng.normal(0.0, 1.5, size=(rows, cols, 3)).astype(np.float32)
+        return np.clip(texture, 0, 255).astype(np.uint8)
+    texture = np.tile(base, (rows, cols, 1))
+    for cell_m, amplitude in ((0.6, 50.0), (0.15, 40.0), (0.04, 30.0)):
+        cell = max(cell_m * tpm, 1.0)
+        grid = rng.uniform(-1, 1, size=(int(rows / cell) + 2, int(cols / cell) + 2, 3))
+        texture += amplitude * cv2.resize(grid.astype(np.float32), (cols, rows), cv2.INTER_CUBIC)
+    area_m2 = rows * cols / tpm**2
+    for _ in range(int(25 * area_m2) + 3):
+        color = tuple(float(c) for c in rng.uniform(0, 255, size=3))
+        center = (int(rng.integers(0, cols)), int(rng.integers(0, rows)))
+        extent = int(rng.uniform(0.02, 0.12) * tpm) + 1
+        if rng.random() < 0.5:
+            cv2.circle(texture, center, extent, color, -1)
+        else:
+            corner = (center[0] + extent, center[1] + int(rng.uniform(0.3, 2.0) * extent))
+            cv2.rectangle(texture, center, corner, color, -1)
+    return np.clip(texture, 0, 255).astype(np.uint8)
+
+
+def _pack(rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+    """Shelf packing of texture blocks: (row0 [F], col0 [F], atlas (rows, cols)).
+
+    A roughly square atlas keeps coordinates below cv2.remap's 32767 limit.
+    """
+    width = max(int(cols.max()), int(np.sqrt(np.sum(rows * cols)) * 1.2))
+    row0, col0 = np.zeros_like(rows), np.zeros_like(cols)
+    shelf_top, shelf_height, x = 0, 0, 0
+    for face in np.argsort(-rows, kind="stable"):
+        if x + cols[face] > width:
+            shelf_top, shelf_height, x = shelf_top + shelf_height, 0, 0
+        row0[face], col0[face] = shelf_top, x
+        x += cols[face]
+        shelf_height = max(shelf_height, int(rows[face]))
+    height = shelf_top + shelf_height
+    if max(height, width) >= 32767:
+        raise ValueError(f"texture atlas {width}x{height} too large; lower texels_per_metre")
+    return row0, col0, (height, width)
+
+
+def build_room(config: SyntheticSceneConfig, seed: int) -> Room:
+    """The room of ``seed``: geometry and a texture per face, distinct for every face."""
+    rng = np.random.default_rng([seed, 0])
+    size = np.array(config.room_size, dtype=np.float64)
+    tpm = config.texels_per_metre
+    faces = _faces(size, _BOXES)
+    poor_faces = {_CEILING_FACE} | {6 + 6 * b + k for b in _POOR_BOXES for k in range(6)}
+    textures, u_axes, v_axes, origins, normals = [], [], [], [], []
+    for face, (axis, lo, hi, normal) in enumerate(faces):
+        u_axis, v_axis = [a for a in range(3) if a != axis]
+        cols = int(np.ceil((hi[u_axis] - lo[u_axis]) * tpm)) + 1
+        rows = int(np.ceil((hi[v_axis] - lo[v_axis]) * tpm)) + 1
+        textures.append(_texture(rng, rows, cols, tpm, face in poor_faces))
+        u_axes.append(u_axis)
+        v_axes.append(v_axis)
+        origins.append(lo)
+        normals.append(normal)
+    rows = np.array([t.shape[0] for t in textures])
+    cols = np.array([t.shape[1] for t in textures])
+    row0, col0, atlas_shape = _pack(rows, cols)
+    atlas = np.zeros(atlas_shape + (3,), dtype=np.uint8)
+    for texture, r, c in zip(textures, row0, col0, strict=True):
+        atlas[r : r + texture.shape[0], c : c + texture.shape[1]] = texture
+    return Room(
+        size=size,
+        boxes=_BOXES.copy(),
+        atlas=atlas,
+        row0=row0,
+        col0=col0,
+        rows=rows,
+        cols=cols,
+        u_axis=np.array(u_axes),
+        v_axis=np.array(v_axes),
+        origin=np.array(origins),
+        normal=np.array(normals),
+        texels_per_metre=tpm,
+    )
+
+
+def cast_rays(
+    room: Room, K: np.ndarray, cam_to_world: np.ndarray, width: int, height: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Nearest hits of a pinhole camera's pixel-centre rays: (t [H, W], face [H, W], rays).
+
+    ``rays`` [3, H, W] float32 are world directions scaled so that ``t`` is the z-depth.
+    The camera must lie inside the room and outside every box; every ray hits a room face.
+    Arrays are component-major because NumPy reductions over a length-3 last axis are far
+    slower than elementwise operations on three contiguous planes; a box is tested only in the
+    image window its projected corners span.
+    """
+    rays = _rays(K, cam_to_world, width, height)
+    origin = cam_to_world[:3, 3]
+    d = np.where(rays == 0.0, np.float32(1e-12), rays)
+    inv = (1.0 / d).astype(np.float32)
+    positive = d > 0
+    o = origin.astype(np.float32)
+    t, face = None, None
+    for axis in range(3):
+        exit_t = (np.where(positive[axis], np.float32(room.size[axis]), 0) - o[axis]) * inv[axis]
+        exit_face = 2 * axis + positive[axis]
+        if t is None:
+            t, face = exit_t, exit_face.astype(np.int64)
+        else:
+            closer = exit_t < t
+            t, face = np.where(closer, exit_t, t), np.where(closer, exit_face, face)
+    for box, (lo, hi) in enumerate(room.boxes.astype(np.float32)):
+        rows, cols = _box_window(K, cam_to_world, lo, hi, width, height)
+        if rows.start >= rows.stop or cols.start >= cols.stop:
+            continue
+        window_inv, window_positive = inv[:, rows, cols], positive[:, rows, cols]
+        near = far = near_face = None
+        for axis in range(3):
+            t_lo = (lo[axis] - o[axis]) * window_inv[axis]
+            t_hi = (hi[axis] - o[axis]) * window_inv[axis]
+            enter, leave = np.minimum(t_lo, t_hi), np.maximum(t_lo, t_hi)
+            # a ray travelling in +axis enters a box through its lo face (side 0)
+            enter_face = 6 + 6 * box + 2 * axis + ~window_positive[axis]
+            if near is None:
+                near, far, near_face = enter, leave, enter_face
+            else:
+                later = enter > near
+                near, near_face = (
+                    np.where(later, enter, near),
+                    np.where(later, enter_face, near_face),
+                )
+                far = np.minimum(far, leave)
+        hit = (near <= far) & (near > 1e-6) & (near < t[rows, cols])
+        t[rows, cols] = np.where(hit, near, t[rows, cols])
+        face[rows, cols] = np.where(hit, near_face, face[rows, cols])
+    return t, face, rays
+
+
+def _box_window(
+    K: np.ndarray, cam_to_world: np.ndarray, lo: np.ndarray, hi: np.ndarray, width: int, height: int
+) -> tuple[slice, slice]:
+    """Pixel rows/cols a box can cover: its corners' projections, or all if any is behind."""
+    corners = np.array(np.meshgrid(*zip(lo, hi, strict=True), indexing="ij")).reshape(3, -1).T
+    camera = (corners - cam_to_world[:3, 3]) @ cam_to_world[:3, :3]
+    if np.any(camera[:, 2] < 1e-3):
+        return slice(0, height), slice(0, width)
+    pixels = camera @ K.T
+    pixels = pixels[:, :2] / pixels[:, 2:]
+    x0, y0 = np.floor(pixels.min(axis=0)).astype(int) - 1
+    x1, y1 = np.ceil(pixels.max(axis=0)).astype(int) + 1
+    return slice(max(y0, 0), min(y1, height)), slice(max(x0, 0), min(x1, width))
+
+
+def _face_axis(face: np.ndarray) -> np.ndarray:
+    return (face % 6) // 2
+
+
+def _sample_texture(room: Room, points: np.ndarray, face: np.ndarray) -> np.ndarray:
+    """Bilinear albedo [H, W, 3] float32 in [0, 1] of hit points [3, H, W] on faces [H, W]."""
+    axis = _face_axis(face)
+    origin = room.origin.T.astype(np.float32)[:, face]
+    u = np.where(axis == 0, points[1] - origin[1], points[0] - origin[0])
+    v = np.where(axis == 2, points[1] - origin[1], points[2] - origin[2])
+    tpm = np.float32(room.texels_per_metre)
+    # clamped inside the face's block so bilinear taps never read a neighbouring face
+    x = np.clip(u * tpm - np.float32(PIXEL_CENTER_OFFSET), 0, room.cols[face] - 1.001)
+    y = np.clip(v * tpm - np.float32(PIXEL_CENTER_OFFSET), 0, room.rows[face] - 1.001)
+    map_x = (x + room.col0[face]).astype(np.float32)
+    map_y = (y + room.row0[face]).astype(np.float32)
+    albedo = cv2.remap(room.atlas, map_x, map_y, cv2.INTER_LINEAR)
+    return albedo.astype(np.float32) * np.float32(1.0 / 255.0)
+
+
+def _rays(K: np.ndarray, cam_to_world: np.ndarray, width: int, height: int) -> np.ndarray:
+    """World directions [3, H, W] float32 through pixel centres, scaled so t is the z-depth."""
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float32) + np.float32(PIXEL_CENTER_OFFSET)
+    Kinv = np.linalg.inv(K).astype(np.float32)
+    camera = [Kinv[i, 0] * xs + Kinv[i, 1] * ys + Kinv[i, 2] for i in range(3)]
+    R = cam_to_world[:3, :3].astype(np.float32)
+    return np.stack(
+        [R[i, 0] * camera[0] + R[i, 1] * camera[1] + R[i, 2] * camera[2] for i in range(3)]
+    )
+
+
+def _shade(room: Room, points: np.ndarray, face: np.ndarray, lights: np.ndarray) -> np.ndarray:
+    """Irradiance [H, W, 1]: ambient plus Lambertian point lights with a distance falloff."""
+    normal = room.normal.T.astype(np.float32)[:, face]
+    irradiance = np.full(points.shape[1:], _AMBIENT, np.float32)
+    for position, intensity in zip(_LIGHTS.astype(np.float32), lights, strict=True):
+        to_light = position[:, None, None] - points
+        distance = np.sqrt(to_light[0] ** 2 + to_light[1] ** 2 + to_light[2] ** 2)
+        facing = normal[0] * to_light[0] + normal[1] * to_light[1] + normal[2] * to_light[2]
+        cosine = np.maximum(facing / distance, 0.0)
+        irradiance += np.float32(intensity) * cosine / (1.0 + (distance / _LIGHT_FALLOFF_M) ** 2)
+    return irradiance[..., None]
+
+
+def _look_rotation(yaw: float, pitch: float, roll: float) -> np.ndarray:
+    """Camera-to-world rotation (columns: right, down, forward) for z-up yaw/pitch/roll."""
+    forward = np.array([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)])
+    right = np.cross(forward, _UP)
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    c, s = np.cos(roll), np.sin(roll)
+    return np.stack([c * right + s * down, -s * right + c * down, forward], axis=1)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Path:
+    """A smooth hand-held path: an ellipse around the room centre with wobble and look-around."""
+
+    radius: float
+    height: float
+    phase: float
+    direction: float
+    yaw_offset: float
+    yaw_amplitude: float
+    wobble: np.ndarray  # [3, 3]: per axis (amplitude, frequency, phase)
+    angles: np.ndarray  # [3, 3]: yaw/pitch/roll (amplitude, frequency, phase)
+
+
+def _make_path(rng: np.random.Generator, test: bool, index: int, jitter_m: float) -> _Path:
+    radii, heights = (0.55, 0.95, 0.75), (1.45, 1.25, 1.6)
+    return _Path(
+        radius=0.8 if test else radii[index % 3],
+        height=1.4 if test else heights[index % 3],
+        phase=rng.uniform(0, 2 * np.pi),
+        direction=-1.0 if (test or index % 2) else 1.0,
+        yaw_offset=np.radians(rng.uniform(-15, 15)),
+        yaw_amplitude=np.radians(20 if test else 30),
+        wobble=np.stack(
+            [
+                jitter_m * rng.uniform(0.5, 1.0, 3),
+                rng.uniform(3, 8, 3),
+                rng.uniform(0, 2 * np.pi, 3),
+            ],
+            axis=1,
+        ),
+        angles=np.stack(
+            [
+                np.radians([1.0, 8.0, 4.0]) * rng.uniform(0.7, 1.0, 3),
+                rng.uniform(1, 4, 3),
+                rng.uniform(0, 2 * np.pi, 3),
+            ],
+            axis=1,
+        ),
+    )
+
+
+def _pose(path: _Path, room_size: np.ndarray, s: float) -> np.ndarray:
+    """Camera-to-world [4, 4] at path parameter ``s`` in [0, 1]."""
+    wave = lambda p: p[:, 0] * np.sin(2 * np.pi * p[:, 1] * s + p[:, 2])  # noqa: E731
+    phi = path.phase + path.direction * 2 * np.pi * s
+    radius = path.radius * (1.0 + 0.1 * np.sin(4 * np.pi * s + path.phase))
+    centre = np.array([room_size[0] / 2, room_size[1] / 2, path.height])
+    position = centre + np.array([radius * np.cos(phi), 0.8 * radius * np.sin(phi), 0.0])
+    position = position + wave(path.wobble)
+    yaw_wobble, pitch, roll = wave(path.angles)
+    yaw = phi + path.yaw_offset + path.yaw_amplitude * np.sin(2 * np.pi * 2 * s) + yaw_wobble
+    pose = np.eye(4)
+    pose[:3, :3] = _look_rotation(yaw, np.radians(-8.0) + pitch, roll)
+    pose[:3, 3] = position
+    return pose
+
+
+def trajectories(config: SyntheticSceneConfig, seed: int) -> dict[str, list[np.ndarray]]:
+    """Camera-to-world poses per split: {"train": [[N, 4, 4], ...], "test": [...]}."""
+    result = {}
+    for which, count, frames in (
+        ("train", config.train_sequences, config.train_frames),
+        ("test", config.test_sequences, config.test_frames),
+    ):
+        sequences = []
+        for index in range(count):
+            rng = np.random.default_rng([seed, 1, int(which == "test"), index])
+            path = _make_path(rng, which == "test", index, config.jitter_m)
+            sequences.append(np.stack([_pose(path, config.room_size, s) for s in _times(frames)]))
+        result[which] = sequences
+    return result
+
+
+def _times(frames: int) -> np.ndarray:
+    return np.arange(frames) / frames
+
+
+def _motion_blur(image: np.ndarray, motion: np.ndarray, fraction: float) -> np.ndarray:
+    """Blurs [H, W, 3] float32 along the image-space motion [2] (px) between frames.
+
+    The average of copies shifted along the motion (one per pixel of blur length) costs a few
+    array adds, where a line kernel in filter2D costs length^2 taps per pixel.
+    """
+    length = float(np.linalg.norm(motion)) * fraction
+    if length < 1.0:
+        return image
+    taps = np.linspace(-0.5, 0.5, int(np.ceil(length)) + 1)[:, None] * length * motion
+    taps = np.round(taps / np.linalg.norm(motion)).astype(int)
+    pad = int(np.abs(taps).max())
+    padded = cv2.copyMakeBorder(image, pad, pad, pad, pad, cv2.BORDER_REPLICATE)
+    height, width = image.shape[:2]
+    out = np.zeros_like(image)
+    for dx, dy in taps:
+        out += padded[pad + dy : pad + dy + height, pad + dx : pad + dx + width]
+    return out / np.float32(len(taps))
+
+
+def render_frame(
+    room: Room,
+    config: SyntheticSceneConfig,
+    pose: np.ndarray,
+    previous_pose: np.ndarray,
+    lights: np.ndarray,
+    exposure: float,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(colour [H, W, 3] uint8 RGB, raw depth [H, W] uint16 mm in the depth camera)."""
+    width, height = config.width, config.height
+    K_color = camera_intrinsics((width, height), COLOR_FOCAL)
+    origin = pose[:3, 3]
+    t, face, rays = cast_rays(room, K_color, pose, width, height)
+    points = origin.astype(np.float32)[:, None, None] + t * rays
+    color = _sample_texture(room, points, face) * _shade(room, points, face, lights)
+    color *= np.float32(255.0 * exposure)
+    previous = previous_pose[:3, :3].T @ (points[:, height // 2, width // 2] - previous_pose[:3, 3])
+    previous_pixel = (K_color @ (previous / previous[2]))[:2]
+    current_pixel = np.array([width / 2, height / 2])
+    color = _motion_blur(color, current_pixel - previous_pixel, config.motion_blur)
+    noise = rng.standard_normal(size=color.shape, dtype=np.float32)
+    color = np.clip(np.round(color + np.float32(config.color_noise_std) * noise), 0, 255)
+    color = color.astype(np.uint8)
+
+    K_depth = camera_intrinsics((width, height), DEPTH_FOCAL)
+    z, depth_face, directions = cast_rays(room, K_depth, pose, width, height)
+    normal = room.normal.T.astype(np.float32)[:, depth_face]
+    cosine = np.abs(np.sum(normal * directions, axis=0)) / np.sqrt(np.sum(directions**2, axis=0))
+    noise = rng.standard_normal(size=z.shape, dtype=np.float32)
+    z = z + noise * np.float32(config.depth_noise_std_m) * z**2
+    depth_mm = np.clip(np.round(z * 1000.0), 1, 65534).astype(np.uint16)
+    depth_mm[(cosine < config.grazing_cos) | (z > config.max_depth_m)] = 0
+    # sensor holes in blobs of 8x8 px, half marked 0 and half 65535 (both appear in 7-Scenes)
+    draw = rng.random((height // 8 + 1, width // 8 + 1))
+    blobs = (
+        np.where(draw < config.depth_hole_fraction / 2, 1, 0)
+        + (np.abs(draw - 0.5) < config.depth_hole_fraction / 4) * 2
+    )
+    holes = cv2.resize(blobs.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST)
+    depth_mm[holes == 1] = 0
+    depth_mm[holes == 2] = 65535
+    return color, depth_mm
+
+
+def format_pose(pose: np.ndarray) -> str:
+    """A 4x4 matrix as 7-Scenes writes it: tab-separated, three-digit exponents (e-001)."""
+
+    def number(value: float) -> str:
+        text = f"{value:.7e}"
+        return re.sub(r"e([+-])(\d+)$", lambda m: f"e{m.group(1)}{int(m.group(2)):03d}", text)
+
+    return "".join("\t".join(f"{number(v):>15}" for v in row) + "\t\n" for row in pose)
+
+
+def _frame_jobs(config: SyntheticSceneConfig, seed: int) -> list[dict]:
+    """One dict per frame: where it goes and everything its rendering depends on."""
+    jobs = []
+    sequence = 0
+    poses = trajectories(config, seed)
+    for which in ("train", "test"):
+        for index, seq_poses in enumerate(poses[which]):
+            sequence += 1
+            rng = np.random.default_rng([seed, 3, sequence])
+            lights = rng.uniform(0.35, 0.65, size=len(_LIGHTS))
+            if which == "test" and index == 0:
+                lights[1] *= 0.4  # the test sequence is shot with one lamp dimmed
+            exposure_phase, exposure_freq = rng.uniform(0, 2 * np.pi), rng.uniform(1, 2)
+            frames = len(seq_poses)
+            for frame, s in enumerate(_times(frames)):
+                exposure = 1.0 + config.exposure_variation * np.sin(
+                    2 * np.pi * exposure_freq * s + exposure_phase
+                )
+                jobs.append(
+                    dict(
+                        split=which,
+                        sequence=sequence,
+                        frame=frame,
+                        pose=seq_poses[frame],
+                        previous_pose=seq_poses[max(frame - 1, 0)] if frame else seq_poses[0],
+                        lights=lights,
+                        exposure=exposure,
+                    )
+                )
+    return jobs
+
+
+def make_scene(
+    out: str | Path,
+    config: SyntheticSceneConfig | str = "small",
+    seed: int = 0,
+    workers: int = 2,
+    progress: bool = True,
+) -> dict:
+    """Writes the scene to ``out`` in the 7-Scenes layout; returns stats (frames, seconds).
+
+    Layout: ``TrainSplit.txt`` / ``TestSplit.txt`` (``sequenceN``), ``seq-0N/frame-NNNNNN.
+    {color.png, depth.png, pose.txt}`` and ``scene.json`` (config and seed, informational).
+    """
+    config = PRESETS[config] if isinstance(config, str) else config
+    out = Path(out)
+    start = time.perf_counter()
+    room = build_room(config, seed)
+    jobs = _frame_jobs(config, seed)
+    sequences = {"train": [], "test": []}
+    for job in jobs:
+        if job["sequence"] not in sequences[job["split"]]:
+            sequences[job["split"]].append(job["sequence"])
+        (out / f"seq-{job['sequence']:02d}").mkdir(parents=True, exist_ok=True)
+    for which, numbers in sequences.items():
+        (out / SPLIT_FILES[which]).write_text("".join(f"sequence{n}\n" for n in numbers))
+
+    def write(job: dict) -> None:
+        rng = np.random.default_rng([seed, 4, job["sequence"], job["frame"]])
+        color, depth = render_frame(
+            room, config, job["pose"], job["previous_pose"], job["lights"], job["exposure"], rng
+        )
+        stem = out / f"seq-{job['sequence']:02d}" / f"frame-{job['frame']:06d}"
+        if not cv2.imwrite(f"{stem}.color.png", cv2.cvtColor(color, cv2.COLOR_RGB2BGR)):
+            raise OSError(f"could not write {stem}.color.png")
+        if not cv2.imwrite(f"{stem}.depth.png", depth):
+            raise OSError(f"could not write {stem}.depth.png")
+        Path(f"{stem}.pose.txt").write_text(format_pose(job["pose"]))
+
+    render_start = time.perf_counter()
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        futures = [pool.submit(write, job) for job in jobs]
+        for future in tqdm(
+            as_completed(futures),
+            total=len(futures),
+            disable=not progress,
+            desc=f"rendering {out.name}",
+            unit="frame",
+        ):
+            future.result()
+    seconds = time.perf_counter() - start
+    render_seconds = time.perf_counter() - render_start
+    meta = dict(seed=seed, config=dataclasses.asdict(config), frames=len(jobs))
+    (out / "scene.json").write_text(json.dumps(meta, indent=2) + "\n")
+    return dict(frames=len(jobs), seconds=seconds, frames_per_second=len(jobs) / render_seconds)
