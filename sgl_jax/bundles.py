@@ -1,0 +1,472 @@
+"""Bundles for the BA trainer: cached SIFT matches between co-visible training images and the
+fixed-shape match tables (tracks) that L_BA consumes.
+
+Owns: the per-scene match cache (:func:`build_bundle_table`: retrieval, OpenCV SIFT, Lowe
+ratio test, USAC fundamental-matrix verification, one ``.npz`` per scene and settings), the
+paper's one-match-per-8x8-patch downsampling and track building (:func:`bundle_tracks`,
+:func:`bundle_batch`, host NumPy), and the train-time pixel-wise adjustment
+(:func:`filter_tracks`, jit/vmap-able). Which images form a bundle is
+:mod:`sgl_jax.retrieval`'s job.
+
+Pixels follow :mod:`sgl_jax.geometry`: continuous, pixel centres at +0.5. OpenCV puts pixel
+centres at integers, so SIFT keypoints get +0.5 when read.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import chex
+import cv2
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from sgl_jax import geometry
+from sgl_jax.config import PAPER_PATCH_SIZE, BundleConfig
+from sgl_jax.retrieval import CoVisibilityRetrieval, Retrieval, frame_names, view_geometry
+
+CACHE_VERSION = 1
+# Settings that change the cached matches (the rest of BundleConfig acts at batch time).
+MATCH_FIELDS = (
+    "sift_features",
+    "ratio",
+    "fundamental_threshold_px",
+    "fundamental_confidence",
+    "fundamental_iterations",
+    "homography_threshold_px",
+    "planar_inlier_ratio",
+    "min_matches",
+)
+# Pairs are matched in (i, j) order, so a small LRU of SIFT features avoids re-detection.
+_FEATURE_CACHE_SIZE = 32
+_MIN_FUNDAMENTAL_POINTS = 8
+
+
+@dataclasses.dataclass(frozen=True)
+class BundleTable:
+    """A scene's bundles: neighbours and verified matches of every (image, neighbour) pair.
+
+    names: N frame names. neighbours [N, k] int32 (-1: none). image_hw [N, 2] int64 (H, W) of
+    the images the matches were found in. pairs [P, 2] int32 unordered pairs (i < j), sorted.
+    Matches of pair p are rows ``offsets[p]:offsets[p + 1]`` of pixels_a [M, 2] float32 (in
+    image ``pairs[p, 0]``), pixels_b [M, 2] float32 (in ``pairs[p, 1]``) and ratio [M] float32
+    (Lowe ratio: best / second-best descriptor distance; lower is better).
+    """
+
+    names: tuple[str, ...]
+    neighbours: np.ndarray
+    image_hw: np.ndarray
+    pairs: np.ndarray
+    offsets: np.ndarray
+    pixels_a: np.ndarray
+    pixels_b: np.ndarray
+    ratio: np.ndarray
+
+    def __post_init__(self) -> None:
+        n, p, m = len(self.names), len(self.pairs), len(self.ratio)
+        chex.assert_shape(self.neighbours, (n, None))
+        chex.assert_shape(self.image_hw, (n, 2))
+        chex.assert_shape(self.pairs, (p, 2))
+        chex.assert_shape(self.offsets, (p + 1,))
+        chex.assert_shape([self.pixels_a, self.pixels_b], (m, 2))
+
+    @property
+    def bundle_size(self) -> int:
+        """n: the query plus its k neighbours."""
+        return self.neighbours.shape[1] + 1
+
+    def pair_matches(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Matches of images a and b: pixels in a [m, 2], pixels in b [m, 2], ratio [m]."""
+        n = len(self.names)
+        lo, hi = min(a, b), max(a, b)
+        keys = self.pairs[:, 0].astype(np.int64) * n + self.pairs[:, 1]
+        p = int(np.searchsorted(keys, lo * n + hi))
+        if p == len(keys) or keys[p] != lo * n + hi:
+            empty = np.zeros((0, 2), np.float32)
+            return empty, empty, np.zeros(0, np.float32)
+        rows = slice(self.offsets[p], self.offsets[p + 1])
+        pa, pb = self.pixels_a[rows], self.pixels_b[rows]
+        return (pa, pb, self.ratio[rows]) if a < b else (pb, pa, self.ratio[rows])
+
+
+def sift_features(image: np.ndarray, config: BundleConfig) -> tuple[np.ndarray, np.ndarray]:
+    """SIFT keypoints of an image [H, W, 3] uint8 RGB or [H, W] uint8.
+
+    Returns pixels [F, 2] float32 (x, y; pixel centres at +0.5) and descriptors [F, 128] float32.
+    """
+    image = np.asarray(image)
+    if image.dtype != np.uint8 or image.ndim not in (2, 3):
+        raise ValueError(
+            f"image must be [H, W, 3] or [H, W] uint8, got {image.shape} {image.dtype}"
+        )
+    gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+    keypoints, descriptors = cv2.SIFT_create(nfeatures=config.sift_features).detectAndCompute(
+        gray, None
+    )
+    if descriptors is None:
+        return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32)
+    pixels = np.array([kp.pt for kp in keypoints], np.float32) + geometry.PIXEL_CENTER_OFFSET
+    return pixels.reshape(-1, 2), descriptors.astype(np.float32)
+
+
+def match_features(
+    features_a: tuple[np.ndarray, np.ndarray],
+    features_b: tuple[np.ndarray, np.ndarray],
+    config: BundleConfig,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Verified matches of two :func:`sift_features` results.
+
+    Mutual nearest neighbours passing Lowe's ratio test, then the inliers of a USAC_MAGSAC
+    fundamental matrix; when a USAC_MAGSAC homography explains at least
+    ``planar_inlier_ratio`` as many matches (a plane or a pure rotation, where F is degenerate
+    and accepts outliers along epipolar lines), the homography's inliers instead (COLMAP's
+    rule). Returns pixels in a [M, 2], pixels in b [M, 2] float32 and ratio [M] float32; empty
+    when fewer than ``config.min_matches`` survive.
+    """
+    (pixels_a, desc_a), (pixels_b, desc_b) = features_a, features_b
+    empty = (np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32), np.zeros(0, np.float32))
+    if len(desc_a) < 2 or len(desc_b) < 2:
+        return empty
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    knn = [m for m in matcher.knnMatch(desc_a, desc_b, k=2) if len(m) == 2]
+    if not knn:
+        return empty
+    qa = np.array([m[0].queryIdx for m in knn])
+    tb = np.array([m[0].trainIdx for m in knn])
+    ratio = np.array([m[0].distance / max(m[1].distance, 1e-12) for m in knn], np.float32)
+    backward = np.array([m.trainIdx for m in matcher.match(desc_b, desc_a)])
+    keep = (ratio < config.ratio) & (backward[tb] == qa)
+    if keep.sum() < max(config.min_matches, _MIN_FUNDAMENTAL_POINTS):
+        return empty
+    pa, pb, ratio = pixels_a[qa[keep]], pixels_b[tb[keep]], ratio[keep]
+    # Epipolar and transfer distances are unchanged by shifting both images' coordinates by
+    # +0.5, so verifying in the +0.5 convention keeps exactly OpenCV-convention inliers.
+    points = (pa.astype(np.float64), pb.astype(np.float64))
+    F, f_inliers = cv2.findFundamentalMat(
+        *points,
+        cv2.USAC_MAGSAC,
+        config.fundamental_threshold_px,
+        config.fundamental_confidence,
+        config.fundamental_iterations,
+    )
+    if F is None or f_inliers is None:
+        return empty
+    inliers = f_inliers.ravel().astype(bool)
+    H, h_inliers = cv2.findHomography(
+        *points,
+        cv2.USAC_MAGSAC,
+        config.homography_threshold_px,
+        maxIters=config.fundamental_iterations,
+        confidence=config.fundamental_confidence,
+    )
+    if H is not None and h_inliers.sum() >= config.planar_inlier_ratio * inliers.sum():
+        inliers = h_inliers.ravel().astype(bool)
+    if inliers.sum() < config.min_matches:
+        return empty
+    return pa[inliers], pb[inliers], ratio[inliers]
+
+
+def neighbour_pairs(neighbours: np.ndarray) -> np.ndarray:
+    """Unordered pairs [P, 2] int32 (i < j, sorted) of every image and each of its neighbours."""
+    n, k = neighbours.shape
+    queries = np.repeat(np.arange(n), k)
+    others = neighbours.reshape(-1)
+    valid = others >= 0
+    pairs = np.sort(np.stack([queries[valid], others[valid]], -1), axis=1)
+    return np.unique(pairs, axis=0).astype(np.int32).reshape(-1, 2)
+
+
+def compute_matches(
+    frames: Any, pairs: np.ndarray, config: BundleConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Matches of every pair [P, 2] of frames (progress bar): offsets [P + 1] int64, then
+    pixels_a [M, 2], pixels_b [M, 2], ratio [M] as in :class:`BundleTable`."""
+    features: collections.OrderedDict[int, tuple[np.ndarray, np.ndarray]] = (
+        collections.OrderedDict()
+    )
+
+    def features_of(i: int) -> tuple[np.ndarray, np.ndarray]:
+        if i in features:
+            features.move_to_end(i)
+        else:
+            features[i] = sift_features(frames[i].image, config)
+            if len(features) > _FEATURE_CACHE_SIZE:
+                features.popitem(last=False)
+        return features[i]
+
+    counts, chunks = [0], []
+    for a, b in tqdm(pairs.tolist(), desc="bundles: SIFT matches", leave=False):
+        chunks.append(match_features(features_of(a), features_of(b), config))
+        counts.append(len(chunks[-1][2]))
+    offsets = np.cumsum(counts).astype(np.int64)
+
+    def stack(column: int, shape: tuple[int, ...]) -> np.ndarray:
+        parts = [chunk[column] for chunk in chunks]
+        return np.concatenate(parts).astype(np.float32) if parts else np.zeros(shape, np.float32)
+
+    return offsets, stack(0, (0, 2)), stack(1, (0, 2)), stack(2, (0,))
+
+
+def cache_key(names: tuple[str, ...], k: int, config: BundleConfig, retrieval: Any) -> str:
+    """The JSON text whose hash names a scene's cache file (frames, k, settings, versions)."""
+    name = getattr(retrieval, "__qualname__", type(retrieval).__qualname__)
+    retrieval_key = getattr(retrieval, "cache_key", None) or f"{retrieval.__module__}.{name}"
+    settings = {
+        "version": CACHE_VERSION,
+        "opencv": cv2.__version__,
+        "frames": hashlib.sha256("\n".join(names).encode()).hexdigest(),
+        "num_frames": len(names),
+        "k": k,
+        "retrieval": retrieval_key,
+        "matching": {name: getattr(config, name) for name in MATCH_FIELDS},
+    }
+    return json.dumps(settings, sort_keys=True)
+
+
+def cache_path(cache_dir: str | Path, key: str) -> Path:
+    """``<cache_dir>/bundles-<first 16 hex digits of sha256(key)>.npz``."""
+    return Path(cache_dir) / f"bundles-{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz"
+
+
+def _load_table(path: Path, key: str, names: tuple[str, ...]) -> BundleTable | None:
+    """The cached table at ``path`` if it is readable and made with ``key``, else None."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            if str(data["key"]) != key or tuple(data["names"].tolist()) != names:
+                return None
+            fields = [f.name for f in dataclasses.fields(BundleTable)][1:]
+            return BundleTable(names, *(data[name] for name in fields))
+    except (OSError, KeyError, ValueError):
+        return None
+
+
+def _save_table(path: Path, key: str, table: BundleTable) -> None:
+    """Writes the table atomically (temporary file, then rename) so readers never see half."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {f.name: getattr(table, f.name) for f in dataclasses.fields(BundleTable)}
+    arrays["names"] = np.array(table.names, dtype=str)
+    handle, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp")
+    try:
+        with os.fdopen(handle, "wb") as file:
+            np.savez(file, key=np.array(key), **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def build_bundle_table(
+    frames: Any,
+    cache_dir: str | Path,
+    config: BundleConfig,
+    k: int,
+    retrieval: Retrieval | None = None,
+) -> BundleTable:
+    """The scene's :class:`BundleTable`, from ``cache_dir`` when cached, else computed and saved.
+
+    ``frames``: the training FrameList (or any sequence of Frames; ``.names`` is read first so a
+    cached scene loads no image). ``k``: neighbours per image (``TrainConfig.bundle_size``).
+    ``retrieval``: defaults to :class:`~sgl_jax.retrieval.CoVisibilityRetrieval` (config).
+    """
+    retrieval = CoVisibilityRetrieval(config) if retrieval is None else retrieval
+    names = frame_names(frames)
+    key = cache_key(names, k, config, retrieval)
+    path = cache_path(cache_dir, key)
+    if path.exists():
+        table = _load_table(path, key, names)
+        if table is not None:
+            return table
+    views = view_geometry(frames, config)
+    neighbours = np.asarray(retrieval(views, k), np.int32)
+    if neighbours.shape != (len(names), k) or neighbours.max(initial=-1) >= len(names):
+        raise ValueError(
+            f"retrieval {retrieval!r} returned {neighbours.shape} (max {neighbours.max()}), "
+            f"expected [{len(names)}, {k}] indices below {len(names)} or -1"
+        )
+    if np.any(neighbours == np.arange(len(names))[:, None]):
+        raise ValueError(f"retrieval {retrieval!r} returned an image as its own neighbour")
+    pairs = neighbour_pairs(neighbours)
+    offsets, pixels_a, pixels_b, ratio = compute_matches(frames, pairs, config)
+    table = BundleTable(
+        names, neighbours, views.image_hw, pairs, offsets, pixels_a, pixels_b, ratio
+    )
+    _save_table(path, key, table)
+    return table
+
+
+def downsample_to_patches(
+    pixels_a: np.ndarray,
+    pixels_b: np.ndarray,
+    ratio: np.ndarray,
+    image_hw: tuple[int, int],
+    pixel_scale: tuple[float, float] = (1.0, 1.0),
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """At most one match per 8x8 patch of either image (the lowest ratio wins).
+
+    Pixels [M, 2] are scaled by ``pixel_scale`` (sx, sy) into the network's image of size
+    ``image_hw`` (H, W, multiples of 8); matches falling outside it are dropped. Returns
+    patch_a [m], patch_b [m] int64 (row-major over the (H/8) x (W/8) patches), pixels_a
+    [m, 2], pixels_b [m, 2] float32 (scaled) and ratio [m].
+    """
+    height, width = image_hw
+    if height % PAPER_PATCH_SIZE or width % PAPER_PATCH_SIZE:
+        raise ValueError(f"image_hw must be multiples of {PAPER_PATCH_SIZE}, got {image_hw}")
+    scale = np.asarray(pixel_scale, np.float32)
+    pa, pb = pixels_a * scale, pixels_b * scale
+
+    def patch_of(p: np.ndarray) -> np.ndarray:
+        cells = np.floor(p / PAPER_PATCH_SIZE).astype(np.int64)
+        return cells[:, 1] * (width // PAPER_PATCH_SIZE) + cells[:, 0]
+
+    inside = np.all((pa >= 0) & (pa < (width, height)) & (pb >= 0) & (pb < (width, height)), 1)
+    pa, pb, ratio = pa[inside], pb[inside], ratio[inside]
+    patch_a, patch_b = patch_of(pa), patch_of(pb)
+    keep = np.arange(len(ratio))
+    for patch in (patch_a, patch_b):
+        order = keep[np.lexsort((ratio[keep], patch[keep]))]
+        first = np.r_[True, patch[order][1:] != patch[order][:-1]]
+        keep = np.sort(order[first])
+    return patch_a[keep], patch_b[keep], pa[keep], pb[keep], ratio[keep]
+
+
+def _components(edges: np.ndarray, num_nodes: int) -> np.ndarray:
+    """Connected-component label [num_nodes] (the smallest node id) of an edge list [E, 2]."""
+    labels = np.arange(num_nodes)
+    while True:
+        low = np.minimum(labels[edges[:, 0]], labels[edges[:, 1]])
+        new = labels.copy()
+        np.minimum.at(new, edges[:, 0], low)
+        np.minimum.at(new, edges[:, 1], low)
+        new = new[new]  # pointer jumping: a label's label lies in the same component
+        if np.array_equal(new, labels):
+            return labels
+        labels = new
+
+
+def bundle_tracks(
+    table: BundleTable,
+    query: int,
+    image_hw: tuple[int, int],
+    config: BundleConfig,
+    pixel_scale: tuple[float, float] = (1.0, 1.0),
+) -> dict[str, np.ndarray]:
+    """The fixed-shape match table of the bundle of frame ``query`` (host NumPy).
+
+    Bundle slot 0 is the query, slots 1..k its neighbours best first; a missing neighbour
+    repeats the query with ``bundle_valid`` False. Tracks join patch-level matches of every
+    cached pair inside the bundle (query-neighbour and neighbour-neighbour); a track that would
+    hold two patches of one image is dropped, and tracks need two observations. Longer tracks
+    come first (ties in a fixed order seeded by ``query``); T = ``config.max_tracks`` rows.
+
+    Returns bundle_index [n] int32, bundle_valid [n] bool, tracks [T, n] int32 (patch index,
+    0 where unobserved), track_pixels [T, n, 2] float32 (matched pixel in the network image),
+    track_mask [T, n] bool.
+    """
+    n, num_tracks = table.bundle_size, config.max_tracks
+    if not 0 <= query < len(table.names):
+        raise IndexError(f"query {query} outside the {len(table.names)} frames of the table")
+    neighbours = table.neighbours[query]
+    bundle_index = np.r_[query, np.where(neighbours >= 0, neighbours, query)].astype(np.int32)
+    bundle_valid = np.r_[True, neighbours >= 0]
+    patches = (image_hw[0] // PAPER_PATCH_SIZE) * (image_hw[1] // PAPER_PATCH_SIZE)
+    ends, pixels, ratios = [], [], []
+    for s in range(n):
+        for r in range(s + 1, n):
+            if not (bundle_valid[s] and bundle_valid[r]):
+                continue
+            matches = table.pair_matches(int(bundle_index[s]), int(bundle_index[r]))
+            patch_s, patch_r, px_s, px_r, ratio = downsample_to_patches(
+                *matches, image_hw, pixel_scale
+            )
+            ends.append(np.stack([s * patches + patch_s, r * patches + patch_r], -1))
+            pixels.append(np.stack([px_s, px_r], 1))
+            ratios.append(ratio)
+    tracks = np.zeros((num_tracks, n), np.int32)
+    track_pixels = np.zeros((num_tracks, n, 2), np.float32)
+    track_mask = np.zeros((num_tracks, n), bool)
+    out = dict(bundle_index=bundle_index, bundle_valid=bundle_valid, tracks=tracks)
+    out.update(track_pixels=track_pixels, track_mask=track_mask)
+    if not ends or not sum(len(r) for r in ratios):
+        return out
+    ends, pixels = np.concatenate(ends), np.concatenate(pixels).reshape(-1, 2)
+    ratios = np.repeat(np.concatenate(ratios), 2)
+    nodes, local = np.unique(ends.reshape(-1), return_inverse=True)
+    labels = _components(local.reshape(-1, 2), len(nodes))
+    # A patch matched in several pairs keeps the pixel of its best-ratio match.
+    order = np.lexsort((ratios, local))
+    best = order[np.r_[True, local[order][1:] != local[order][:-1]]]
+    node_pixels = np.zeros((len(nodes), 2), np.float32)
+    node_pixels[local[best]] = pixels[best]
+    slot = nodes // patches
+    component, component_of = np.unique(labels, return_inverse=True)
+    size = np.bincount(component_of)
+    slots_seen = np.bincount(np.unique(component_of * n + slot) // n, minlength=len(component))
+    usable = (size == slots_seen) & (size >= 2)
+    tie_break = np.random.default_rng(query).permutation(len(component))
+    ranked = np.lexsort((tie_break, -size))
+    ranked = ranked[usable[ranked]][:num_tracks]
+    row_of = np.full(len(component), -1)
+    row_of[ranked] = np.arange(len(ranked))
+    rows = row_of[component_of]
+    kept = rows >= 0
+    tracks[rows[kept], slot[kept]] = nodes[kept] % patches
+    track_pixels[rows[kept], slot[kept]] = node_pixels[kept]
+    track_mask[rows[kept], slot[kept]] = True
+    return out
+
+
+def bundle_batch(
+    frame_indices: np.ndarray,
+    table: BundleTable,
+    image_hw: tuple[int, int],
+    config: BundleConfig,
+    pixel_scale: tuple[float, float] = (1.0, 1.0),
+) -> dict[str, np.ndarray]:
+    """:func:`bundle_tracks` of each query in ``frame_indices [B]``, stacked: bundle_index
+    [B, n] int32, bundle_valid [B, n] bool, tracks [B, T, n] int32, track_pixels [B, T, n, 2]
+    float32, track_mask [B, T, n] bool. Gather images/poses/K of ``bundle_index`` from the
+    data pipeline; ``pixel_scale`` maps the cached images' pixels to the network's."""
+    indices = np.asarray(frame_indices).reshape(-1)
+    per_query = [
+        bundle_tracks(table, int(i), image_hw, config, pixel_scale) for i in indices.tolist()
+    ]
+    return {name: np.stack([b[name] for b in per_query]) for name in per_query[0]}
+
+
+def filter_tracks(
+    track_patch: jnp.ndarray,
+    track_pixels: jnp.ndarray,
+    track_mask: jnp.ndarray,
+    keypoint_mask: jnp.ndarray,
+    keypoint_pixels: jnp.ndarray,
+    snap: bool = True,
+) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """The paper's pixel-wise adjustment of a bundle's match table, at train time (jit-able).
+
+    track_patch [T, n] int32, track_pixels [T, n, 2] float32, track_mask [T, n] bool (one
+    bundle, :func:`bundle_tracks`); keypoint_mask [n, h*w] bool (SGL's c_uv >= Thresh) and
+    keypoint_pixels [n, h*w, 2] float32 (SGL's Fine_uv) of the bundle's images.
+
+    An observation whose patch is below the confidence threshold is dropped, and a track left
+    with fewer than two observations is dropped whole (no match remains). With ``snap`` (the
+    paper's pixel-wise match) a kept observation sits at SGL's keypoint pixel of its patch;
+    without, at the SIFT pixel (patch-wise match). Returns pixels [T, n, 2], mask [T, n].
+    """
+    num_tracks, n = track_patch.shape
+    chex.assert_shape(track_pixels, (num_tracks, n, 2))
+    chex.assert_shape(track_mask, (num_tracks, n))
+    chex.assert_shape(keypoint_mask, (n, None))
+    chex.assert_shape(keypoint_pixels, (n, keypoint_mask.shape[1], 2))
+    slots = jnp.arange(n)[None, :]
+    mask = track_mask & keypoint_mask[slots, track_patch]
+    mask = mask & (jnp.sum(mask, axis=1, keepdims=True) >= 2)
+    pixels = keypoint_pixels[slots, track_patch] if snap else track_pixels
+    return jnp.where(mask[..., None], pixels, 0.0).astype(jnp.float32), mask

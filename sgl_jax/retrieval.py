@@ -1,0 +1,253 @@
+"""Retrieval of co-visible training images for the BA trainer's bundles.
+
+Owns the :class:`Retrieval` interface (``(views, k) -> neighbours [N, k]``), the per-frame
+geometry it reads (:class:`ViewGeometry`: poses, intrinsics, a coarse depth grid) and the default
+pose- and depth-based co-visibility graph (:class:`CoVisibilityRetrieval`): a grid of pixels of
+image a is back-projected at its depth, projected into image b and counted when it lands inside
+b, in front of it and (where b has depth) at b's depth. The paper uses HOW (image retrieval);
+any callable with the same signature replaces the default (see ``docs/design/bundles.md``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Sequence
+from typing import Any, Protocol
+
+import chex
+import jax
+import numpy as np
+from tqdm.auto import tqdm
+
+from sgl_jax import geometry
+from sgl_jax.config import BundleConfig
+
+# Upper bound on the [chunk, N, G, 3] float32 array of one step of the overlap computation.
+_MAX_CHUNK_ELEMENTS = 1 << 22
+
+
+@dataclasses.dataclass(frozen=True)
+class ViewGeometry:
+    """What a retrieval sees of the N training frames (NumPy, host side).
+
+    names: N frame names. cam_to_world [N, 4, 4] float64. K [N, 3, 3] float64.
+    image_hw [N, 2] int64 (height, width) of each frame's image.
+    depth_grid [N, gy, gx] float32: median z-depth (metres) of each grid cell from the frame's
+    depth map or SfM points; 0 where the cell has none. median_depth [N] float32 > 0: depth used
+    for cells without any (the frame's median, else the scene's, else the config fallback).
+    """
+
+    names: tuple[str, ...]
+    cam_to_world: np.ndarray
+    K: np.ndarray
+    image_hw: np.ndarray
+    depth_grid: np.ndarray
+    median_depth: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = len(self.names)
+        gy, gx = self.depth_grid.shape[1:]
+        chex.assert_shape(self.cam_to_world, (n, 4, 4))
+        chex.assert_shape(self.K, (n, 3, 3))
+        chex.assert_shape(self.image_hw, (n, 2))
+        chex.assert_shape(self.depth_grid, (n, gy, gx))
+        chex.assert_shape(self.median_depth, (n,))
+
+
+class Retrieval(Protocol):
+    """Chooses each training image's bundle partners.
+
+    Called as ``retrieval(views, k)``; returns ``[N, k]`` int32 indices into the frames, best
+    first, never the image itself, ``-1`` where fewer than k partners qualify. An optional
+    ``cache_key`` attribute (str) names its settings so that cached bundles follow them.
+    """
+
+    def __call__(self, views: ViewGeometry, k: int) -> np.ndarray: ...
+
+
+def _cell_centres(image_hw: Sequence[int], grid_hw: tuple[int, int]) -> np.ndarray:
+    """Continuous coordinates ``[gy * gx, 2]`` (x, y) of the centres of an image's grid cells."""
+    ys = (np.arange(grid_hw[0]) + 0.5) * image_hw[0] / grid_hw[0]
+    xs = (np.arange(grid_hw[1]) + 0.5) * image_hw[1] / grid_hw[1]
+    return np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
+
+
+def _cell_of(x, y, height, width, grid_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Grid cell (row, col) of continuous coordinates (broadcasting; clipped to the grid)."""
+    row = np.clip(np.floor(y * grid_hw[0] / height), 0, grid_hw[0] - 1).astype(np.int64)
+    col = np.clip(np.floor(x * grid_hw[1] / width), 0, grid_hw[1] - 1).astype(np.int64)
+    return row, col
+
+
+def _cell_medians(
+    pixels: np.ndarray, values: np.ndarray, image_hw: Sequence[int], grid_hw: tuple[int, int]
+) -> np.ndarray:
+    """Median ``[gy, gx]`` of ``values [M]`` per grid cell of ``pixels [M, 2]``; 0 if empty."""
+    row, col = _cell_of(pixels[:, 0], pixels[:, 1], image_hw[0], image_hw[1], grid_hw)
+    cell = row * grid_hw[1] + col
+    order = np.lexsort((values, cell))
+    cell, values = cell[order], values[order]
+    out = np.zeros(grid_hw[0] * grid_hw[1], np.float32)
+    starts = np.flatnonzero(np.r_[True, cell[1:] != cell[:-1]]) if len(cell) else np.zeros(0, int)
+    ends = np.r_[starts[1:], len(cell)]
+    # Sorted by (cell, value): a cell's median sits at the middle of its run.
+    out[cell[starts]] = (values[(starts + ends - 1) // 2] + values[(starts + ends) // 2]) / 2
+    return out.reshape(grid_hw)
+
+
+def depth_map_grid(depth: np.ndarray, grid_hw: tuple[int, int]) -> np.ndarray:
+    """Cell medians ``[gy, gx]`` float32 of a depth map ``[H, W]`` (0 = invalid ignored)."""
+    depth = np.asarray(depth, np.float32)
+    if depth.ndim != 2:
+        raise ValueError(f"depth must have shape [H, W], got {depth.shape}")
+    valid = np.isfinite(depth) & (depth > 0)
+    rows, cols = np.nonzero(valid)
+    pixels = np.stack([cols, rows], -1).astype(np.float64) + geometry.PIXEL_CENTER_OFFSET
+    return _cell_medians(pixels, depth[valid], depth.shape, grid_hw)
+
+
+def sparse_depth_grid(
+    pixels: np.ndarray,
+    points: np.ndarray,
+    cam_to_world: np.ndarray,
+    image_hw: Sequence[int],
+    grid_hw: tuple[int, int],
+) -> np.ndarray:
+    """Cell medians ``[gy, gx]`` of the z-depth of SfM points ``[M, 3]`` seen at ``pixels``."""
+    R, t = geometry.world_to_cam_from_matrix(np.asarray(cam_to_world, np.float64))
+    z = (np.asarray(points, np.float64) @ np.asarray(R).T + np.asarray(t))[:, 2]
+    pixels = np.asarray(pixels, np.float64)
+    inside = (z > 0) & np.all(pixels >= 0, -1) & (pixels[:, 0] < image_hw[1])
+    inside &= pixels[:, 1] < image_hw[0]
+    return _cell_medians(pixels[inside], z[inside].astype(np.float32), image_hw, grid_hw)
+
+
+def frame_names(frames: Any) -> tuple[str, ...]:
+    """Names of a FrameList (its ``.names``, no image loaded) or of any sequence of Frames."""
+    names = getattr(frames, "names", None)
+    if names is None:
+        names = [frames[i].name for i in range(len(frames))]
+    return tuple(str(name) for name in names)
+
+
+def view_geometry(frames: Any, config: BundleConfig) -> ViewGeometry:
+    """Loads every frame once (progress bar) and summarises its geometry for retrieval.
+
+    ``frames``: a FrameList or any sequence of Frames (``image``, ``K``, ``cam_to_world``,
+    ``depth`` or None, ``sparse_pixels``/``sparse_points`` or None, ``name``).
+    """
+    n = len(frames)
+    if n == 0:
+        raise ValueError("view_geometry: frames is empty")
+    grid_hw = (config.covis_grid_y, config.covis_grid_x)
+    cam_to_world = np.zeros((n, 4, 4))
+    K = np.zeros((n, 3, 3))
+    image_hw = np.zeros((n, 2), np.int64)
+    depth_grid = np.zeros((n,) + grid_hw, np.float32)
+    median_depth = np.zeros(n, np.float32)
+    names = []
+    for i in tqdm(range(n), desc="bundles: frame geometry", leave=False):
+        frame = frames[i]
+        names.append(frame.name)
+        geometry.validate_intrinsics(frame.K)
+        cam_to_world[i], K[i] = frame.cam_to_world, frame.K
+        image_hw[i] = frame.image.shape[:2]
+        if frame.depth is not None:
+            if frame.depth.shape != frame.image.shape[:2]:
+                raise ValueError(
+                    f"frame {frame.name!r}: depth {frame.depth.shape} does not match image "
+                    f"{frame.image.shape[:2]}"
+                )
+            depth_grid[i] = depth_map_grid(frame.depth, grid_hw)
+            valid = frame.depth[frame.depth > 0]
+        elif frame.sparse_points is not None and frame.sparse_pixels is not None:
+            depth_grid[i] = sparse_depth_grid(
+                frame.sparse_pixels, frame.sparse_points, frame.cam_to_world, image_hw[i], grid_hw
+            )
+            valid = depth_grid[i][depth_grid[i] > 0]
+        else:
+            valid = np.zeros(0, np.float32)
+        median_depth[i] = np.median(valid) if valid.size else 0.0
+    known = median_depth > 0
+    scene_depth = np.median(median_depth[known]) if known.any() else config.fallback_depth_m
+    median_depth[~known] = scene_depth
+    return ViewGeometry(tuple(names), cam_to_world, K, image_hw, depth_grid, median_depth)
+
+
+def directed_overlap(views: ViewGeometry, config: BundleConfig) -> np.ndarray:
+    """``[N, N]`` float32: fraction of image a's grid samples that image b sees (row a, col b).
+
+    A sample is image a's cell centre at the cell's depth (a's median depth where the cell has
+    none). It counts for b when it projects inside b's image, in front of b, and, where b's
+    depth grid knows the depth at that spot, within ``depth_tolerance`` (relative) of it.
+    """
+    n = len(views.names)
+    gy, gx = views.depth_grid.shape[1:]
+    samples = np.stack([_cell_centres(hw, (gy, gx)) for hw in views.image_hw])
+    depth = views.depth_grid.reshape(n, -1)
+    depth = np.where(depth > 0, depth, views.median_depth[:, None])
+    cam = jax.vmap(geometry.backproject)(views.K, samples, depth)
+    world = jax.vmap(geometry.transform)(
+        views.cam_to_world[:, :3, :3], views.cam_to_world[:, :3, 3], cam
+    )
+    R, t = jax.vmap(geometry.world_to_cam_from_matrix)(views.cam_to_world)
+    to_all_cameras = jax.vmap(geometry.transform, in_axes=(0, 0, None), out_axes=1)
+    project_all = jax.vmap(geometry.project, in_axes=(0, 1), out_axes=1)
+    height, width = views.image_hw[None, :, None, 0], views.image_hw[None, :, None, 1]
+    b = np.arange(n)[None, :, None]
+    chunk = max(1, _MAX_CHUNK_ELEMENTS // (n * samples.shape[1] * 3))
+    out = np.zeros((n, n), np.float32)
+    for start in tqdm(range(0, n, chunk), desc="bundles: co-visibility", leave=False):
+        pts = to_all_cameras(R, t, world[start : start + chunk])  # [chunk, N(b), G, 3]
+        uv = np.asarray(project_all(views.K, pts))
+        z = np.asarray(pts[..., 2])
+        x, y = uv[..., 0], uv[..., 1]
+        seen = (z > 0) & (x >= 0) & (y >= 0) & (x < width) & (y < height)
+        row, col = _cell_of(x, y, height, width, (gy, gx))
+        depth_b = views.depth_grid[b, row, col]
+        consistent = (depth_b <= 0) | (np.abs(z - depth_b) <= config.depth_tolerance * depth_b)
+        out[start : start + chunk] = np.mean(seen & consistent, axis=-1)
+    return out
+
+
+def top_k_neighbours(scores: np.ndarray, k: int, min_score: float) -> np.ndarray:
+    """``[N, k]`` int32: per row the k best other columns of ``scores [N, N]`` scoring at least
+    ``min_score``, best first (ties: lower index), ``-1`` where fewer qualify."""
+    scores = np.asarray(scores, np.float64)
+    n = scores.shape[0]
+    chex.assert_shape(scores, (n, n))
+    if k < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
+    masked = np.where(np.eye(n, dtype=bool), -np.inf, scores)
+    order = np.argsort(-masked, axis=1, kind="stable")[:, :k]
+    best = np.take_along_axis(masked, order, 1)
+    neighbours = np.where(best >= min_score, order, -1).astype(np.int32)
+    if k > n - 1:
+        neighbours = np.pad(neighbours, ((0, 0), (0, k - neighbours.shape[1])), constant_values=-1)
+    return neighbours
+
+
+@dataclasses.dataclass(frozen=True)
+class CoVisibilityRetrieval:
+    """Default :class:`Retrieval`: top-k by symmetric frustum overlap ``min(O_ab, O_ba)``.
+
+    The minimum of the two directed overlaps bounds how many patches of either image can find
+    a partner in the other (a close-up inside a wide view overlaps little the other way).
+    """
+
+    config: BundleConfig = BundleConfig()
+
+    def scores(self, views: ViewGeometry) -> np.ndarray:
+        """Symmetric overlap ``[N, N]`` float32 in [0, 1]."""
+        directed = directed_overlap(views, self.config)
+        return np.minimum(directed, directed.T)
+
+    def __call__(self, views: ViewGeometry, k: int) -> np.ndarray:
+        return top_k_neighbours(self.scores(views), k, self.config.min_overlap)
+
+    @property
+    def cache_key(self) -> str:
+        fields = ("covis_grid_x", "covis_grid_y", "min_overlap", "depth_tolerance")
+        settings = {name: getattr(self.config, name) for name in fields + ("fallback_depth_m",)}
+        return "covisibility:" + json.dumps(settings, sort_keys=True)

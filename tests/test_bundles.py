@@ -1,0 +1,314 @@
+"""Bundles: co-visibility retrieval, verified SIFT matches, the cache, tracks, filter_tracks.
+
+The scene is a textured plane (world z = 0) seen by pinhole cameras; views are rendered with
+cv2.warpPerspective, so the plane homographies are the ground truth of every match.
+"""
+
+import dataclasses
+import os
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sgl_jax import bundles, geometry, retrieval
+from sgl_jax.config import BundleConfig
+
+HEIGHT, WIDTH = 240, 320
+TEXTURE_PX = 1024
+METRES_PER_TEXEL = 0.005
+CAMERA_HEIGHT = 2.0
+K = geometry.intrinsics(300.0, 310.0, 161.0, 118.5)
+# Camera centres (x, y) above the plane and axis-angle rotations: view 1 overlaps view 0
+# strongly, view 2 (a pure shift) partly, view 3 not at all.
+CENTRES = [(2.0, 2.5), (2.3, 2.6), (3.2, 2.5), (4.6, 4.6)]
+ROTATIONS = [(0.0, 0.0, 0.0), (0.06, -0.04, 0.2), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)]
+
+
+@dataclasses.dataclass(frozen=True)
+class Frame:
+    """The data contract's Frame (sgl_jax.data's may not exist yet)."""
+
+    image: np.ndarray
+    K: np.ndarray
+    cam_to_world: np.ndarray
+    depth: np.ndarray | None
+    name: str
+    sparse_pixels: np.ndarray | None = None
+    sparse_points: np.ndarray | None = None
+
+
+class CountingFrames:
+    """A FrameList stand-in: ``.names`` without loading, ``[i]`` counts loads."""
+
+    def __init__(self, frames):
+        self.frames = frames
+        self.names = [f.name for f in frames]
+        self.loads = 0
+
+    def __len__(self):
+        return len(self.frames)
+
+    def __getitem__(self, i):
+        self.loads += 1
+        return self.frames[i]
+
+
+def _texture(seed: int = 0) -> np.ndarray:
+    """Multi-scale random texture [512, 512, 3] uint8 with blobs and edges for SIFT."""
+    rng = np.random.default_rng(seed)
+    img = np.zeros((TEXTURE_PX, TEXTURE_PX), np.float32)
+    for size in (2, 8, 32):
+        noise = rng.uniform(0, 1, (TEXTURE_PX // size, TEXTURE_PX // size)).astype(np.float32)
+        img += cv2.resize(noise, (TEXTURE_PX, TEXTURE_PX), interpolation=cv2.INTER_CUBIC)
+    for _ in range(1500):
+        centre = tuple(int(v) for v in rng.integers(0, TEXTURE_PX, 2))
+        cv2.circle(img, centre, int(rng.integers(2, 9)), float(rng.uniform(-1, 4)), -1)
+    gray = cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    return np.stack([gray, gray // 2 + 100, 255 - gray // 4], -1)
+
+
+def _pose(index: int) -> tuple[np.ndarray, np.ndarray]:
+    """World-to-camera (R, t) of a camera at CAMERA_HEIGHT looking down at the plane (+z)."""
+    R = np.asarray(geometry.so3_exp(jnp.asarray(ROTATIONS[index], jnp.float32)), np.float64)
+    centre = np.array([*CENTRES[index], -CAMERA_HEIGHT])
+    return R, -R @ centre
+
+
+def _plane_homography(index: int) -> np.ndarray:
+    """Texture -> image homography in the +0.5 pixel-centre convention of both."""
+    R, t = _pose(index)
+    return K @ np.column_stack([R[:, 0] * METRES_PER_TEXEL, R[:, 1] * METRES_PER_TEXEL, t])
+
+
+def _shift(dx: float) -> np.ndarray:
+    return np.array([[1.0, 0, dx], [0, 1.0, dx], [0, 0, 1.0]])
+
+
+def _apply(H: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+    p = np.c_[pixels, np.ones(len(pixels))] @ H.T
+    return p[:, :2] / p[:, 2:]
+
+
+def _render(index: int, texture: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Image [H, W, 3] uint8 and z-depth [H, W] of view ``index``."""
+    # warpPerspective uses OpenCV's integer-centre pixels: conjugate by the 0.5 shift.
+    H_cv = _shift(-0.5) @ _plane_homography(index) @ _shift(0.5)
+    image = cv2.warpPerspective(texture, H_cv, (WIDTH, HEIGHT), flags=cv2.INTER_LINEAR)
+    R, t = _pose(index)
+    pixels = np.asarray(geometry.pixel_centers(HEIGHT, WIDTH), np.float64).reshape(-1, 2)
+    rays = np.c_[pixels, np.ones(len(pixels))] @ np.linalg.inv(K).T  # z = 1 camera rays
+    centre = -R.T @ t
+    depth = -centre[2] / (rays @ R)[:, 2]  # ray / plane z = 0 intersection, as z-depth
+    return image, depth.reshape(HEIGHT, WIDTH).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def frames() -> list[Frame]:
+    texture = _texture()
+    out = []
+    for i in range(len(CENTRES)):
+        image, depth = _render(i, texture)
+        R, t = _pose(i)
+        c2w = np.asarray(geometry.cam_to_world_matrix(jnp.asarray(R), jnp.asarray(t)), np.float64)
+        out.append(Frame(image, K.copy(), c2w, depth, f"seq-00/frame-{i:06d}"))
+    return out
+
+
+def _gt_map(a: int, b: int) -> np.ndarray:
+    """Image a -> image b homography (pixel centres at +0.5)."""
+    return _plane_homography(b) @ np.linalg.inv(_plane_homography(a))
+
+
+def test_directed_overlap_matches_analytic_shift(frames):
+    config = BundleConfig()
+    views = retrieval.view_geometry(frames, config)
+    overlap = retrieval.directed_overlap(views, config)
+    # Views 0 and 2 differ by a pure shift at constant depth: a sample moves by -f dx / h.
+    xs = (np.arange(config.covis_grid_x) + 0.5) * WIDTH / config.covis_grid_x
+    shifted = xs - K[0, 0] * (CENTRES[2][0] - CENTRES[0][0]) / CAMERA_HEIGHT
+    expected = np.mean((shifted >= 0) & (shifted < WIDTH))
+    assert overlap[0, 2] == pytest.approx(expected, abs=1e-6)
+    assert overlap[2, 0] == pytest.approx(expected, abs=1e-6)
+    assert overlap[0, 0] == pytest.approx(1.0)
+    assert overlap[0, 3] == 0.0 and overlap[3, 0] == 0.0
+    # Without depth the frame falls back to the scene's median depth (the same plane).
+    no_depth = [dataclasses.replace(f, depth=None) if i == 0 else f for i, f in enumerate(frames)]
+    views = retrieval.view_geometry(no_depth, config)
+    assert views.median_depth[0] == pytest.approx(np.median(views.median_depth[1:]))
+    assert retrieval.directed_overlap(views, config)[0, 2] == pytest.approx(expected, abs=1e-6)
+    # An occluder 1 m in front of view 2 everywhere hides view 0's samples from it.
+    occluded = list(frames)
+    occluded[2] = dataclasses.replace(frames[2], depth=np.ones((HEIGHT, WIDTH), np.float32))
+    views = retrieval.view_geometry(occluded, config)
+    assert retrieval.directed_overlap(views, config)[0, 2] == 0.0
+
+
+def test_covisibility_ranks_overlapping_views(frames):
+    config = BundleConfig(min_overlap=0.1)
+    views = retrieval.view_geometry(frames, config)
+    retrieve = retrieval.CoVisibilityRetrieval(config)
+    scores = retrieve.scores(views)
+    np.testing.assert_allclose(scores, scores.T)
+    neighbours = retrieve(views, 3)
+    assert neighbours.shape == (4, 3) and neighbours.dtype == np.int32
+    np.testing.assert_array_equal(neighbours[0], [1, 2, -1])
+    np.testing.assert_array_equal(neighbours[3], [-1, -1, -1])
+    assert scores[0, 1] > scores[0, 2] > config.min_overlap > scores[0, 3]
+
+
+def test_top_k_neighbours_against_sort():
+    rng = np.random.default_rng(3)
+    scores = rng.uniform(0, 1, (7, 7))
+    got = retrieval.top_k_neighbours(scores, 4, 0.3)
+    for i in range(7):
+        candidates = [j for j in np.argsort(-scores[i]) if j != i and scores[i, j] >= 0.3][:4]
+        np.testing.assert_array_equal(got[i], candidates + [-1] * (4 - len(candidates)))
+    assert retrieval.top_k_neighbours(scores[:3, :3], 4, 0.0).shape == (3, 4)
+
+
+def test_sparse_depth_grid_matches_depth_map(frames):
+    frame = frames[1]
+    rng = np.random.default_rng(0)
+    rows, cols = rng.integers(0, HEIGHT, 4000), rng.integers(0, WIDTH, 4000)
+    pixels = np.stack([cols, rows], -1) + 0.5
+    R, t = geometry.world_to_cam_from_matrix(frame.cam_to_world)
+    cam = np.c_[pixels, np.ones(len(pixels))] @ np.linalg.inv(K).T * frame.depth[rows, cols, None]
+    points = (cam - np.asarray(t)) @ np.asarray(R)  # R^T (x - t)
+    sparse = retrieval.sparse_depth_grid(
+        pixels, points, frame.cam_to_world, (HEIGHT, WIDTH), (6, 8)
+    )
+    dense = retrieval.depth_map_grid(frame.depth, (6, 8))
+    np.testing.assert_allclose(sparse, dense, rtol=0.02)
+
+
+def test_matches_agree_with_homography(frames):
+    config = BundleConfig()
+    features = [bundles.sift_features(frames[i].image, config) for i in (0, 1)]
+    pa, pb, ratio = bundles.match_features(features[0], features[1], config)
+    assert len(pa) >= 100
+    assert np.all(ratio < config.ratio)
+    error = np.linalg.norm(_apply(_gt_map(0, 1), pa) - pb, axis=1)
+    assert error.max() < 2.0
+    assert np.median(error) < 0.5
+    # Views that share no texture keep no match.
+    far = bundles.match_features(
+        features[0], bundles.sift_features(frames[3].image, config), config
+    )
+    assert len(far[0]) == 0
+
+
+def test_downsample_keeps_one_match_per_patch():
+    rng = np.random.default_rng(1)
+    pa = rng.uniform(-5, 170, (600, 2)).astype(np.float32)
+    pb = rng.uniform(0, 165, (600, 2)).astype(np.float32)
+    ratio = rng.uniform(0, 1, 600).astype(np.float32)
+    image_hw, scale = (80, 96), (0.5, 0.5)
+    patch_a, patch_b, qa, qb, r = bundles.downsample_to_patches(pa, pb, ratio, image_hw, scale)
+    assert len(np.unique(patch_a)) == len(patch_a) == len(np.unique(patch_b)) > 20
+    np.testing.assert_array_equal(patch_a, (qa[:, 1] // 8) * 12 + qa[:, 0] // 8)
+    np.testing.assert_array_equal(patch_b, (qb[:, 1] // 8) * 12 + qb[:, 0] // 8)
+    assert np.all((qa >= 0) & (qa < (96, 80)) & (qb >= 0) & (qb < (96, 80)))
+    # Each kept match is the best-ratio input match of its patch in image a.
+    sa, sb = pa * 0.5, pb * 0.5
+    inside = np.all((sa >= 0) & (sa < (96, 80)) & (sb >= 0) & (sb < (96, 80)), 1)
+    input_patch = (np.floor(sa[:, 1] / 8) * 12 + np.floor(sa[:, 0] / 8)).astype(int)
+    for patch, value in zip(patch_a, r, strict=True):
+        assert value == ratio[inside & (input_patch == patch)].min()
+
+
+def test_table_cache_tracks_and_reuse(frames, tmp_path):
+    config = BundleConfig(max_tracks=256)
+    counted = CountingFrames(frames)
+    table = bundles.build_bundle_table(counted, tmp_path, config, k=2)
+    files = list(tmp_path.glob("bundles-*.npz"))
+    assert len(files) == 1 and counted.loads > 0
+    np.testing.assert_array_equal(table.neighbours, [[1, 2], [0, 2], [1, 0], [-1, -1]])
+    np.testing.assert_array_equal(table.pairs, [[0, 1], [0, 2], [1, 2]])
+    mtime = os.stat(files[0]).st_mtime_ns
+    # Second call: loaded from disk, no frame touched, the file left as it was.
+    fresh = CountingFrames(frames)
+    again = bundles.build_bundle_table(fresh, tmp_path, config, k=2)
+    assert fresh.loads == 0 and os.stat(files[0]).st_mtime_ns == mtime
+    for field in dataclasses.fields(bundles.BundleTable):
+        np.testing.assert_array_equal(getattr(again, field.name), getattr(table, field.name))
+    # Batch-time settings share the cache; matching settings get their own file.
+    bundles.build_bundle_table(
+        CountingFrames(frames), tmp_path, dataclasses.replace(config, max_tracks=8), 2
+    )
+    assert len(list(tmp_path.glob("bundles-*.npz"))) == 1
+    bundles.build_bundle_table(
+        CountingFrames(frames), tmp_path, dataclasses.replace(config, ratio=0.7), 2
+    )
+    assert len(list(tmp_path.glob("bundles-*.npz"))) == 2
+
+    # Tracks of bundle 0 at half resolution: matched pixels agree with the homographies.
+    image_hw, scale = (HEIGHT // 2, WIDTH // 2), (0.5, 0.5)
+    batch = bundles.bundle_batch(np.array([0, 3]), table, image_hw, config, scale)
+    assert batch["tracks"].shape == (2, 256, 3) and batch["tracks"].dtype == np.int32
+    assert batch["track_pixels"].shape == (2, 256, 3, 2)
+    np.testing.assert_array_equal(batch["bundle_index"], [[0, 1, 2], [3, 3, 3]])
+    np.testing.assert_array_equal(batch["bundle_valid"], [[True, True, True], [True, False, False]])
+    assert not batch["track_mask"][1].any()
+    mask, pixels, tracks = batch["track_mask"][0], batch["track_pixels"][0], batch["tracks"][0]
+    lengths = mask.sum(1)
+    assert (lengths >= 2).sum() > 50 and set(np.unique(lengths)) <= {0, 2, 3}
+    assert np.all(np.diff(lengths) <= 0)  # longer tracks first
+    assert (lengths == 3).sum() > 10
+    for slot in range(3):
+        seen = mask[:, slot]
+        cells = np.floor(pixels[seen, slot] / 8).astype(int)
+        np.testing.assert_array_equal(tracks[seen, slot], cells[:, 1] * (WIDTH // 16) + cells[:, 0])
+        assert len(np.unique(tracks[seen, slot])) == seen.sum()  # a patch in one track only
+    # Tracks join patches, so observations linked only through a third image's patch may be
+    # up to one patch diagonal (8 * sqrt(2) px here) apart; most are direct matches.
+    for a, b in [(0, 1), (0, 2), (1, 2)]:
+        both = mask[:, a] & mask[:, b]
+        full_a, full_b = pixels[both, a] / 0.5, pixels[both, b] / 0.5
+        error = np.linalg.norm(_apply(_gt_map(a, b), full_a) - full_b, axis=1) * 0.5
+        assert both.sum() > 10 and np.median(error) < 0.5
+        assert error.max() < 8 * np.sqrt(2) + 1
+
+
+def _filter_reference(patch, pixels, mask, kp_mask, kp_pixels, snap):
+    out_mask = np.zeros_like(mask)
+    out_pixels = np.zeros_like(pixels)
+    for t in range(patch.shape[0]):
+        kept = [s for s in range(patch.shape[1]) if mask[t, s] and kp_mask[s, patch[t, s]]]
+        if len(kept) < 2:
+            continue
+        for s in kept:
+            out_mask[t, s] = True
+            out_pixels[t, s] = kp_pixels[s, patch[t, s]] if snap else pixels[t, s]
+    return out_pixels, out_mask
+
+
+@pytest.mark.parametrize("snap", [True, False])
+def test_filter_tracks_jit_vmap_against_numpy(snap):
+    rng = np.random.default_rng(2)
+    batch, num_tracks, n, patches = 2, 40, 4, 30
+    patch = rng.integers(0, patches, (batch, num_tracks, n)).astype(np.int32)
+    pixels = rng.uniform(0, 50, (batch, num_tracks, n, 2)).astype(np.float32)
+    mask = rng.uniform(size=(batch, num_tracks, n)) < 0.7
+    kp_mask = rng.uniform(size=(batch, n, patches)) < 0.6
+    kp_pixels = rng.uniform(0, 50, (batch, n, patches, 2)).astype(np.float32)
+    fn = jax.jit(jax.vmap(lambda *a: bundles.filter_tracks(*a, snap=snap)))
+    got_pixels, got_mask = fn(patch, pixels, mask, kp_mask, kp_pixels)
+    for b in range(batch):
+        ref_pixels, ref_mask = _filter_reference(
+            patch[b], pixels[b], mask[b], kp_mask[b], kp_pixels[b], snap
+        )
+        np.testing.assert_array_equal(np.asarray(got_mask[b]), ref_mask)
+        np.testing.assert_allclose(np.asarray(got_pixels[b]), ref_pixels)
+    assert 0 < int(got_mask.sum()) < int(mask.sum())
+
+
+def test_bad_inputs_raise():
+    with pytest.raises(ValueError, match="multiples of 8"):
+        bundles.downsample_to_patches(np.zeros((1, 2)), np.zeros((1, 2)), np.zeros(1), (30, 40))
+    with pytest.raises(ValueError, match="uint8"):
+        bundles.sift_features(np.zeros((8, 8, 3), np.float32), BundleConfig())
+    with pytest.raises(ValueError, match="empty"):
+        retrieval.view_geometry([], BundleConfig())
