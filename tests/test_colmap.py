@@ -2,6 +2,8 @@
 read back and checked by reprojection; undistortion against COLMAP's distortion formulas."""
 
 import struct
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -9,7 +11,10 @@ import numpy as np
 import pytest
 
 from sgl_jax import geometry
-from sgl_jax.data import colmap
+from sgl_jax.data import colmap, dsac_layout
+from sgl_jax.data.records import Problems
+
+REPO = Path(__file__).resolve().parents[1]
 
 WIDTH, HEIGHT = 64, 48
 # (model, params): fx != fy and an off-centre principal point where the model allows it.
@@ -31,14 +36,17 @@ def colmap_distort(model: str, params, normalized: np.ndarray) -> np.ndarray:
     else:
         fx, fy, cx, cy = p[:4]
     r2 = x * x + y * y
-    k1 = k2 = p1 = p2 = 0.0
+    k1 = k2 = p1 = p2 = k3 = k4 = k5 = k6 = 0.0
     if model == "SIMPLE_RADIAL":
         k1 = p[3]
     elif model == "RADIAL":
         k1, k2 = p[3], p[4]
     elif model == "OPENCV":
         k1, k2, p1, p2 = p[4:8]
-    radial = k1 * r2 + k2 * r2 * r2
+    elif model == "FULL_OPENCV":
+        k1, k2, p1, p2, k3, k4, k5, k6 = p[4:12]
+    r4, r6 = r2 * r2, r2 * r2 * r2
+    radial = (1 + k1 * r2 + k2 * r4 + k3 * r6) / (1 + k4 * r2 + k5 * r4 + k6 * r6) - 1
     dx = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
     dy = y * radial + 2 * p2 * x * y + p1 * (r2 + 2 * y * y)
     return np.stack([fx * (x + dx) + cx, fy * (y + dy) + cy], axis=-1)
@@ -183,6 +191,10 @@ def test_intrinsics_of_each_model():
         ("SIMPLE_RADIAL", [300.0, 320.0, 240.0, -0.25]),
         ("RADIAL", [300.0, 310.0, 250.0, -0.2, 0.05]),
         ("OPENCV", [320.0, 290.0, 330.0, 230.0, -0.25, 0.06, 0.004, -0.003]),
+        (
+            "FULL_OPENCV",
+            [310.0, 300.0, 322.0, 241.0, -0.2, 0.05, 0.002, 0.001, 0.01, 0.05, 0.01, 0.002],
+        ),
     ],
 )
 def test_undistort_points_inverts_colmap_distortion(model, params):
@@ -240,3 +252,64 @@ def test_bad_files_are_named(tmp_path):
         colmap.read_cameras_text(tmp_path / "cameras.txt")
     with pytest.raises(FileNotFoundError, match="no COLMAP model"):
         colmap.read_model(tmp_path / "nowhere")
+
+
+def write_project(root: Path, fmt: str = "bin", seed: int = 0):
+    """A COLMAP project: images/<names> (random PNGs) and sparse/0/ (the tiny model)."""
+    scene = write_model(root / "sparse" / "0", fmt, seed)
+    rng = np.random.default_rng(seed)
+    for image_id, *_ in scene[2]:
+        path = root / "images" / image_file_name(image_id)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(path), rng.integers(0, 256, (HEIGHT, WIDTH, 3), dtype=np.uint8))
+    return scene
+
+
+def check_frame_reprojects(frame) -> None:
+    """Sparse targets of a frame project onto their pixels with the frame's pose and K."""
+    T, K = frame.cam_to_world, frame.K
+    cam = (frame.sparse_points - T[:3, 3]) @ T[:3, :3]
+    projected = cam[:, :2] / cam[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
+    assert len(frame.sparse_pixels) > 20
+    np.testing.assert_allclose(frame.sparse_pixels, projected, atol=1e-4)
+
+
+def test_colmap_project_opens_as_scene(tmp_path):
+    write_project(tmp_path, "txt")
+    assert colmap.is_colmap_scene(tmp_path)
+    (tmp_path / colmap.TEST_LIST_FILE).write_text("seq a/img_002.png\n")
+    splits = colmap.open_colmap_scene(tmp_path, Problems(skip=False))
+    assert splits["test"].names == ["seq a/img_002"] and len(splits["train"]) == 4
+    for frames in splits.values():
+        assert not frames.has_depth and frames.image_size == (WIDTH, HEIGHT)
+        for i in range(len(frames)):
+            frame = frames[i]
+            assert frame.image.shape == (HEIGHT, WIDTH, 3) and frame.depth is None
+            np.testing.assert_array_equal(frame.K, frames.K(i))
+            check_frame_reprojects(frame)
+
+
+def test_import_colmap_writes_a_dsac_layout_scene(tmp_path):
+    write_project(tmp_path / "project", "bin")
+    out = tmp_path / "scene"
+    result = subprocess.run(
+        [sys.executable, str(REPO / "bin" / "import-colmap"), str(tmp_path / "project/sparse/0"),
+         str(tmp_path / "project/images"), str(out), "--test-every", "3"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "3 train, 2 test" in result.stdout
+    splits = dsac_layout.open_dsac_layout(out, Problems(skip=False))
+    assert splits["test"].names == ["seq a-img_001", "seq a-img_004"]
+    model = colmap.read_model(tmp_path / "project/sparse/0")
+    by_frame = {colmap.frame_name(im.name).replace("/", "-"): im for im in model.images.values()}
+    for which, frames in splits.items():
+        for i in range(len(frames)):
+            frame = frames[i]
+            check_frame_reprojects(frame)
+            image = by_frame[frame.name]
+            written = (out / which / "rgb" / f"{frame.name}.png").read_bytes()
+            source = (tmp_path / "project/images" / image.name).read_bytes()
+            # Pinhole cameras are copied unchanged, distorted ones re-rendered.
+            pinhole = model.cameras[image.camera_id].model.endswith("PINHOLE")
+            assert (written == source) == pinhole

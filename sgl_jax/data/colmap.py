@@ -24,8 +24,11 @@ from pathlib import Path
 import cv2
 import jax
 import numpy as np
+from tqdm import tqdm
 
 from sgl_jax import geometry
+from sgl_jax.data import dsac_layout
+from sgl_jax.data.records import DataError, Frame, FrameList, Problems, read_color
 
 # name -> (COLMAP model id, number of parameters); ids and counts of COLMAP's camera_models.h.
 CAMERA_MODELS: dict[str, tuple[int, int]] = {
@@ -44,6 +47,8 @@ CAMERA_MODELS: dict[str, tuple[int, int]] = {
 MODEL_NAMES: dict[int, str] = {model_id: name for name, (model_id, _) in CAMERA_MODELS.items()}
 # Models whose distortion is OpenCV's (radial-tangential / rational) and can be undistorted.
 SUPPORTED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV")
+TEST_LIST_FILE = "test_list.txt"  # optional, beside images/ and sparse/ of a COLMAP project
+DEFAULT_TEST_EVERY = 8  # LLFF / Mip-NeRF 360 convention: images 0, 8, 16, ... are test
 # COLMAP stores "no 3D point" as uint64 max, i.e. -1 as int64.
 INVALID_POINT3D_ID = -1
 MODEL_FILES = ("cameras", "images", "points3D")
@@ -477,3 +482,181 @@ def split_images(
         "train": [n for n in ordered if n not in test],
         "test": [n for n in ordered if n in test],
     }
+
+
+# ---------------------------------------------------------------- scenes
+
+
+def find_model_dir(folder: str | Path) -> Path | None:
+    """The model folder of a COLMAP project ``folder``: ``sparse/0``, ``sparse`` or itself."""
+    folder = Path(folder)
+    for candidate in (folder / "sparse" / "0", folder / "sparse", folder):
+        try:
+            find_model_files(candidate)
+        except FileNotFoundError:
+            continue
+        return candidate
+    return None
+
+
+def is_colmap_scene(folder: str | Path) -> bool:
+    """Whether ``folder`` holds ``images/`` and a COLMAP model (``sparse/0``, ``sparse``)."""
+    folder = Path(folder)
+    return (folder / "images").is_dir() and find_model_dir(folder) is not None
+
+
+class _ColmapSplit:
+    """The images of one split, undistorted on load; ``load(i)`` reads frame i."""
+
+    def __init__(self, model: Model, images: list[Image], images_dir: Path, problems: Problems):
+        self.model = model
+        self.images, self.paths, self.names, self.K, self.dist = [], [], [], [], []
+        sizes = {}
+        for image in images:
+            path = images_dir / image.name
+            if not path.is_file():
+                problems.report(DataError(path, "image of the COLMAP model is missing"))
+                continue
+            camera = model.cameras[image.camera_id]
+            try:
+                K, dist = camera_intrinsics(camera)
+            except ValueError as error:
+                problems.report(DataError(path, str(error)))
+                continue
+            sizes.setdefault((camera.width, camera.height), image.name)
+            self.images.append(image)
+            self.paths.append(path)
+            self.names.append(frame_name(image.name))
+            self.K.append(K)
+            self.dist.append(dist)
+        if not self.images:
+            raise DataError(images_dir, "no usable images of the COLMAP model in this split")
+        if len(sizes) > 1:
+            raise DataError(
+                images_dir,
+                "images of one split must share one size (batches have fixed shapes); found "
+                + ", ".join(f"{w}x{h} (e.g. {name})" for (w, h), name in sizes.items()),
+            )
+        self.image_size = next(iter(sizes))
+        self.cam_to_world = cam_to_world_from_colmap(
+            np.stack([im.qvec for im in self.images]), np.stack([im.tvec for im in self.images])
+        )
+
+    def needs_undistortion(self, index: int) -> bool:
+        return bool(np.any(self.dist[index]))
+
+    def load(self, index: int) -> Frame:
+        image = read_color(self.paths[index], self.image_size)
+        K, dist = self.K[index], self.dist[index]
+        pixels, points = image_observations(self.model, self.images[index], K, dist)
+        return Frame(
+            image=undistort_image(image, K, dist),
+            K=K.copy(),
+            cam_to_world=self.cam_to_world[index].copy(),
+            depth=None,
+            name=self.names[index],
+            sparse_pixels=pixels,
+            sparse_points=points,
+        )
+
+
+def _open_splits(
+    model_dir: str | Path,
+    images_dir: str | Path,
+    problems: Problems,
+    test_every: int | None,
+    test_list: str | Path | None,
+) -> dict[str, _ColmapSplit]:
+    model = read_model(model_dir)
+    by_name = {image.name: image for image in model.images.values()}
+    names = split_images(list(by_name), test_every=test_every, test_list=test_list)
+    return {
+        which: _ColmapSplit(model, [by_name[n] for n in names[which]], Path(images_dir), problems)
+        for which in ("train", "test")
+    }
+
+
+def open_colmap(
+    model_dir: str | Path,
+    images_dir: str | Path,
+    problems: Problems,
+    *,
+    test_every: int | None = None,
+    test_list: str | Path | None = None,
+) -> dict[str, FrameList]:
+    """Both splits of a COLMAP model over ``images_dir``, undistorted to pinhole on load.
+
+    Frames carry the model's pinhole K, camera-to-world poses, no depth, and the undistorted
+    observations of triangulated points as ``sparse_pixels`` / ``sparse_points``.
+    """
+    splits = _open_splits(model_dir, images_dir, problems, test_every, test_list)
+    return {
+        which: FrameList(
+            names=split.names,
+            cam_to_world=split.cam_to_world,
+            intrinsics=np.stack(split.K),
+            load=split.load,
+            image_size=split.image_size,
+            has_depth=False,
+        )
+        for which, split in splits.items()
+    }
+
+
+def open_colmap_scene(
+    folder: str | Path, problems: Problems, *, test_every: int | None = None
+) -> dict[str, FrameList]:
+    """A COLMAP project folder (``images/`` + ``sparse/[0/]``) as splits: ``test_list.txt``
+    beside them names the test images, else every ``test_every``-th (default 8) image is one."""
+    folder = Path(folder)
+    model_dir = find_model_dir(folder)
+    if model_dir is None or not (folder / "images").is_dir():
+        raise DataError(folder, "not a COLMAP project (need images/ and sparse/0 or sparse/)")
+    test_list = folder / TEST_LIST_FILE
+    if test_list.is_file() and test_every is None:
+        return open_colmap(model_dir, folder / "images", problems, test_list=test_list)
+    every = DEFAULT_TEST_EVERY if test_every is None else test_every
+    return open_colmap(model_dir, folder / "images", problems, test_every=every)
+
+
+def import_colmap(
+    model_dir: str | Path,
+    images_dir: str | Path,
+    out: str | Path,
+    problems: Problems,
+    *,
+    test_every: int | None = None,
+    test_list: str | Path | None = None,
+) -> dict[str, int]:
+    """Writes a COLMAP model as a DSAC*/ACE-layout scene at ``out``; returns frames per split.
+
+    Distorted images are undistorted and written as PNG; images of pinhole cameras are copied
+    unchanged. Each frame gets its pose, full 3x3 K and ``sparse/`` observations. Frame names
+    are the image paths without extension, ``/`` replaced by ``-``.
+    """
+    out = Path(out)
+    splits = _open_splits(model_dir, images_dir, problems, test_every, test_list)
+    seen: dict[str, str] = {}
+    counts = {}
+    for which, split in splits.items():
+        for index in tqdm(range(len(split.names)), desc=f"import {which}", unit="image"):
+            name = split.names[index].replace("/", "-")
+            if name in seen:
+                raise ValueError(
+                    f"images {seen[name]!r} and {split.names[index]!r} both map to {name!r}"
+                )
+            seen[name] = split.names[index]
+            frame = split.load(index)
+            dsac_layout.write_frame(
+                out,
+                which,
+                name,
+                frame.cam_to_world,
+                frame.K,
+                image=frame.image if split.needs_undistortion(index) else None,
+                image_file=None if split.needs_undistortion(index) else split.paths[index],
+                sparse_pixels=frame.sparse_pixels,
+                sparse_points=frame.sparse_points,
+            )
+        counts[which] = len(split.names)
+    return counts

@@ -1,0 +1,114 @@
+"""The DSAC*/ACE layout: files written here by hand (DSAC* naming) and by write_frame."""
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from sgl_jax import geometry
+from sgl_jax.data import dsac_layout
+from sgl_jax.data.records import DataError, Problems
+
+WIDTH, HEIGHT = 40, 24
+
+
+def random_pose(rng: np.random.Generator) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(rng.normal(0, 0.5, 3)).as_matrix()
+    T[:3, 3] = rng.normal(0, 2.0, 3)
+    return T
+
+
+def write_dsac_star_scene(root: Path, seed: int = 0) -> dict:
+    """DSAC*'s own naming: <stem>.color.png, .pose.txt, .calibration.txt (one focal),
+    .depth.png; test split with 3x3 K files and no depth."""
+    rng = np.random.default_rng(seed)
+    truth = {}
+    for split, count in (("train", 3), ("test", 2)):
+        for folder in ("rgb", "poses", "calibration") + (("depth",) if split == "train" else ()):
+            (root / split / folder).mkdir(parents=True)
+        for i in range(count):
+            stem = f"seq-0{i + 1}-frame-00000{i}"
+            image = rng.integers(0, 256, (HEIGHT, WIDTH, 3), dtype=np.uint8)
+            cv2.imwrite(str(root / split / "rgb" / f"{stem}.color.png"), image[:, :, ::-1])
+            pose = random_pose(rng)
+            np.savetxt(root / split / "poses" / f"{stem}.pose.txt", pose)
+            if split == "train":
+                focal = 30.0 + i
+                (root / split / "calibration" / f"{stem}.calibration.txt").write_text(f"{focal}\n")
+                K = geometry.intrinsics(focal, focal, WIDTH / 2, HEIGHT / 2)
+                depth = rng.integers(0, 5000, (HEIGHT, WIDTH)).astype(np.uint16)
+                depth[0, 0] = 65535
+                cv2.imwrite(str(root / split / "depth" / f"{stem}.depth.png"), depth)
+            else:
+                K = geometry.intrinsics(31.0, 29.0, 18.25, 13.5)
+                np.savetxt(root / split / "calibration" / f"{stem}.calibration.txt", K)
+                depth = None
+            truth[(split, stem)] = (image, pose, K, depth)
+    return truth
+
+
+def test_reads_dsac_star_files(tmp_path):
+    truth = write_dsac_star_scene(tmp_path)
+    assert dsac_layout.is_dsac_layout(tmp_path) and not dsac_layout.is_dsac_layout(tmp_path / "x")
+    splits = dsac_layout.open_dsac_layout(tmp_path, Problems(skip=False))
+    assert splits["train"].has_depth and not splits["test"].has_depth
+    assert splits["train"].image_size == (WIDTH, HEIGHT)
+    for (split, stem), (image, pose, K, depth) in truth.items():
+        frames = splits[split]
+        i = frames.names.index(stem)
+        np.testing.assert_allclose(frames.cam_to_world[i], pose, atol=1e-15)
+        np.testing.assert_array_equal(frames.K(i), K)
+        frame = frames[i]
+        np.testing.assert_array_equal(frame.image, image)
+        np.testing.assert_array_equal(frame.K, K)
+        assert frame.sparse_pixels is None
+        if depth is None:
+            assert frame.depth is None
+        else:
+            expected = np.where(depth == 65535, 0, depth) / 1000.0
+            np.testing.assert_allclose(frame.depth, expected, rtol=1e-6)
+
+
+def test_missing_files_are_reported_or_skipped(tmp_path):
+    write_dsac_star_scene(tmp_path)
+    (tmp_path / "train" / "depth" / "seq-02-frame-000001.depth.png").unlink()
+    (tmp_path / "train" / "calibration" / "seq-03-frame-000002.calibration.txt").write_text("1 2\n")
+    with pytest.raises(DataError, match="depth/ has no file"):
+        dsac_layout.open_dsac_layout(tmp_path, Problems(skip=False))
+    problems = Problems(skip=True)
+    splits = dsac_layout.open_dsac_layout(tmp_path, problems)
+    assert splits["train"].names == ["seq-01-frame-000000"]
+    assert any("1 number (focal) or 3x3 K" in problem for _, problem in problems.found)
+
+
+def test_write_frame_round_trip(tmp_path):
+    rng = np.random.default_rng(3)
+    image = rng.integers(0, 256, (HEIGHT, WIDTH, 3), dtype=np.uint8)
+    pose = random_pose(rng)
+    K = geometry.intrinsics(33.3, 28.1, 17.9, 12.6)
+    depth = rng.uniform(0.5, 4.0, (HEIGHT, WIDTH)).astype(np.float32)
+    depth[3, 4] = 0.0
+    pixels = rng.uniform(0, WIDTH, (7, 2)).astype(np.float32)
+    points = rng.normal(0, 100.0, (7, 3))
+    dsac_layout.write_frame(
+        tmp_path, "train", "a", pose, K, image=image, depth_m=depth,
+        sparse_pixels=pixels, sparse_points=points,
+    )  # fmt: skip
+    jpeg = tmp_path / "b.jpg"
+    cv2.imwrite(str(jpeg), image)
+    dsac_layout.write_frame(tmp_path, "test", "b", pose, K, image_file=jpeg)
+    splits = dsac_layout.open_dsac_layout(tmp_path, Problems(skip=False))
+    frame = splits["train"][0]
+    np.testing.assert_array_equal(frame.image, image)
+    np.testing.assert_array_equal(frame.cam_to_world, pose)
+    np.testing.assert_array_equal(frame.K, K)
+    np.testing.assert_allclose(frame.depth, np.round(depth * 1000) / 1000, atol=1e-6)
+    np.testing.assert_array_equal(frame.sparse_pixels, pixels)
+    np.testing.assert_array_equal(frame.sparse_points, points)
+    assert (tmp_path / "test" / "rgb" / "b.jpg").read_bytes() == jpeg.read_bytes()
+    assert splits["test"][0].depth is None
+    with pytest.raises(ValueError, match="without '/'"):
+        dsac_layout.write_frame(tmp_path, "train", "x/y", pose, K, image=image)
