@@ -302,6 +302,13 @@ def build_bundle_table(
     return table
 
 
+def _run_starts(sorted_values: np.ndarray) -> np.ndarray:
+    """[M] bool: True at the first element of each run of equal values (also when M = 0)."""
+    starts = np.ones(len(sorted_values), bool)
+    starts[1:] = sorted_values[1:] != sorted_values[:-1]
+    return starts
+
+
 def downsample_to_patches(
     pixels_a: np.ndarray,
     pixels_b: np.ndarray,
@@ -332,8 +339,7 @@ def downsample_to_patches(
     keep = np.arange(len(ratio))
     for patch in (patch_a, patch_b):
         order = keep[np.lexsort((ratio[keep], patch[keep]))]
-        first = np.r_[True, patch[order][1:] != patch[order][:-1]]
-        keep = np.sort(order[first])
+        keep = np.sort(order[_run_starts(patch[order])])
     return patch_a[keep], patch_b[keep], pa[keep], pb[keep], ratio[keep]
 
 
@@ -402,7 +408,7 @@ def bundle_tracks(
     labels = _components(local.reshape(-1, 2), len(nodes))
     # A patch matched in several pairs keeps the pixel of its best-ratio match.
     order = np.lexsort((ratios, local))
-    best = order[np.r_[True, local[order][1:] != local[order][:-1]]]
+    best = order[_run_starts(local[order])]
     node_pixels = np.zeros((len(nodes), 2), np.float32)
     node_pixels[local[best]] = pixels[best]
     slot = nodes // patches

@@ -217,6 +217,8 @@ def test_downsample_keeps_one_match_per_patch():
     input_patch = (np.floor(sa[:, 1] / 8) * 12 + np.floor(sa[:, 0] / 8)).astype(int)
     for patch, value in zip(patch_a, r, strict=True):
         assert value == ratio[inside & (input_patch == patch)].min()
+    empty = bundles.downsample_to_patches(pa[:0], pb[:0], ratio[:0], image_hw, scale)
+    assert all(len(x) == 0 for x in empty)
 
 
 def test_table_cache_tracks_and_reuse(frames, tmp_path):
@@ -270,6 +272,56 @@ def test_table_cache_tracks_and_reuse(frames, tmp_path):
         error = np.linalg.norm(_apply(_gt_map(a, b), full_a) - full_b, axis=1) * 0.5
         assert both.sum() > 10 and np.median(error) < 0.5
         assert error.max() < 8 * np.sqrt(2) + 1
+
+
+def _hand_table(with_pair_12: bool) -> bundles.BundleTable:
+    """Three 16x16 images (2x2 patches); pairs (0, 1), (0, 2) and optionally (1, 2)."""
+    matches = {
+        (0, 1): [((1, 1), (9, 1), 0.1), ((9, 9), (1, 9), 0.2), ((2, 2), (3, 3), 0.5)],
+        (0, 2): [((1.5, 1.5), (1, 1), 0.3), ((9, 1), (9, 9), 0.4)],
+        (1, 2): [((9, 1), (9, 9), 0.2)],
+    }
+    pairs = [(0, 1), (0, 2)] + ([(1, 2)] if with_pair_12 else [])
+    rows = [m for pair in pairs for m in matches[pair]]
+    neighbours = [[1, 2], [0, 2], [0, 1]] if with_pair_12 else [[1, 2], [0, -1], [0, -1]]
+    return bundles.BundleTable(
+        names=("a", "b", "c"),
+        neighbours=np.array(neighbours, np.int32),
+        image_hw=np.full((3, 2), 16),
+        pairs=np.array(pairs, np.int32),
+        offsets=np.cumsum([0] + [len(matches[pair]) for pair in pairs]),
+        pixels_a=np.array([r[0] for r in rows], np.float32),
+        pixels_b=np.array([r[1] for r in rows], np.float32),
+        ratio=np.array([r[2] for r in rows], np.float32),
+    )
+
+
+def _track_set(out: dict) -> set:
+    return {
+        tuple((s, int(out["tracks"][t, s])) for s in range(3) if out["track_mask"][t, s])
+        for t in range(len(out["tracks"]))
+        if out["track_mask"][t].any()
+    }
+
+
+def test_tracks_join_pairs_and_drop_conflicts():
+    config = BundleConfig(max_tracks=6)
+    out = bundles.bundle_tracks(_hand_table(False), 0, (16, 16), config)
+    assert _track_set(out) == {((0, 0), (1, 1), (2, 0)), ((0, 3), (1, 2)), ((0, 1), (2, 3))}
+    assert out["track_mask"][0].sum() == 3  # the longest track first
+    # Image 0's patch 0 is in two matches: it keeps the pixel of the better ratio (0.1).
+    np.testing.assert_allclose(out["track_pixels"][0], [[1, 1], [9, 1], [1, 1]])
+    # Pair (1, 2) links the two tracks through two patches of image 0 and of image 2: dropped.
+    out = bundles.bundle_tracks(_hand_table(True), 0, (16, 16), config)
+    assert _track_set(out) == {((0, 3), (1, 2))}
+    # T = 1 keeps the longest track only.
+    out = bundles.bundle_tracks(_hand_table(False), 0, (16, 16), BundleConfig(max_tracks=1))
+    assert _track_set(out) == {((0, 0), (1, 1), (2, 0))}
+    # Bundle of image 1: its only neighbour is 0, so slot 2 is a padded repeat of the query.
+    out = bundles.bundle_tracks(_hand_table(False), 1, (16, 16), config)
+    np.testing.assert_array_equal(out["bundle_index"], [1, 0, 1])
+    np.testing.assert_array_equal(out["bundle_valid"], [True, True, False])
+    assert _track_set(out) == {((0, 1), (1, 0)), ((0, 2), (1, 3))}
 
 
 def _filter_reference(patch, pixels, mask, kp_mask, kp_pixels, snap):
