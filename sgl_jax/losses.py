@@ -272,3 +272,195 @@ def stage1_loss(
         "depth_frac": jnp.mean(use_depth.astype(dtype)),
     }
     return loss, metrics
+
+
+# ----------------------------------------------------------------------------- stage-2 terms
+
+
+def angle_loss(R_gt: Array, R: Array) -> Array:
+    """L_angle [] = arccos((trace(R_gt^T R) - 1) / 2) / pi, in [0, 1]; R_gt, R [3, 3].
+
+    Evaluated through ``geometry.rotation_angle`` (an atan2 form), whose gradient stays finite
+    at zero error where arccos' does not.
+    """
+    chex.assert_shape([R_gt, R], (3, 3))
+    return geometry.rotation_angle(R_gt, R) / jnp.pi
+
+
+def translation_loss(t_gt: Array, t: Array) -> Array:
+    """L_trans [] = ||t_gt - t||_2 (metres) of world-to-camera translations t_gt, t [3]."""
+    chex.assert_shape([t_gt, t], (3,))
+    return safe_norm(t_gt - t)
+
+
+def bundle_adjustment_terms(
+    coords: Array,
+    R: Array,
+    t: Array,
+    K: Array,
+    tracks: Array,
+    track_pixels: Array,
+    track_mask: Array,
+    config: LossConfig = DEFAULT_CONFIG,
+    pose_mask: Array | None = None,
+) -> dict[str, Array]:
+    """The three parts of L_BA for one bundle of n images, each a masked mean.
+
+    Args:
+        coords: [n, h, w, 3] predicted world points of the bundle's images.
+        R, t: [n, 3, 3], [n, 3] world-to-camera SGL poses (differentiable).
+        K: [n, 3, 3] intrinsics.
+        tracks: [T, n] int32 row-major patch index (v * w + u) of track T's observation in
+            image i; entries outside [0, h * w) count as absent.
+        track_pixels: [T, n, 2] the matched pixel centres (x, y).
+        track_mask: [T, n] bool, observation present (and its patch above the threshold).
+        config: LossConfig (repro_soft_clamp_px, coord_clamp_m, min_depth_m).
+        pose_mask: [n] bool, images whose pose is usable (e.g. PnP success); default all.
+    Returns:
+        {"own": mean soft-clamped px error ||p_i - pi(K_i (R_i y_i + t_i))|| over observations,
+         "cross": the same for the track's points y_j of the other images j != i projected into
+         image i at p_i, over (i, j) pairs, "consistency": mean soft-clamped
+         ||mean_j y_j - y_i|| (m) over observations of tracks seen at least twice,
+         "observations": number of observations used by "own"}.
+        A projection counts only where the point's depth in camera i is >= min_depth_m.
+    """
+    n, h, w = coords.shape[:3]
+    chex.assert_shape(coords, (n, h, w, 3))
+    chex.assert_shape(R, (n, 3, 3))
+    chex.assert_shape([t], (n, 3))
+    chex.assert_shape(K, (n, 3, 3))
+    chex.assert_rank([tracks, track_pixels, track_mask], [2, 3, 2])
+    chex.assert_equal_shape([tracks, track_mask])
+    chex.assert_axis_dimension(tracks, 1, n)
+    chex.assert_shape(track_pixels, (*tracks.shape, 2))
+    dtype = coords.dtype
+    in_range = (tracks >= 0) & (tracks < h * w)
+    observed = jnp.asarray(track_mask, bool) & in_range
+    if pose_mask is not None:
+        chex.assert_shape(pose_mask, (n,))
+        posed = jnp.asarray(pose_mask, bool)
+    else:
+        posed = jnp.ones((n,), bool)
+    index = jnp.where(in_range, tracks, 0)
+    points = coords.reshape(n, h * w, 3)[jnp.arange(n)[None, :], index]  # [T, n, 3]
+    images = jnp.arange(n)
+
+    def into_image(R_i, t_i, K_i, pixels_i, observed_i, posed_i, i):
+        cam = geometry.transform(R_i, t_i, points)  # every track point of every image, [T, n, 3]
+        err = safe_norm(geometry.project(K_i, cam) - pixels_i[:, None, :])
+        cost = soft_clamp(err, config.repro_soft_clamp_px)
+        usable = observed_i[:, None] & observed & (cam[..., 2] >= config.min_depth_m) & posed_i
+        own = usable & (images == i)[None, :]
+        cross = usable & (images != i)[None, :]
+        return (
+            jnp.sum(jnp.where(own, cost, 0.0)),
+            jnp.sum(own),
+            jnp.sum(jnp.where(cross, cost, 0.0)),
+            jnp.sum(cross),
+        )
+
+    own_sum, own_count, cross_sum, cross_count = jax.vmap(into_image)(
+        R,
+        t,
+        jnp.asarray(K, dtype),
+        jnp.asarray(track_pixels, dtype).swapaxes(0, 1),
+        observed.T,
+        posed,
+        images,
+    )
+    weight = observed.astype(dtype)
+    seen = jnp.sum(weight, axis=1)  # [T]
+    mean_point = jnp.sum(points * weight[..., None], axis=1) / jnp.maximum(seen, 1.0)[:, None]
+    spread = soft_clamp(safe_norm(mean_point[:, None, :] - points), config.coord_clamp_m)
+    consistent = observed & (seen >= 2)[:, None]
+
+    def ratio(total, count):
+        return jnp.sum(total) / jnp.maximum(jnp.sum(count), 1).astype(dtype)
+
+    return {
+        "own": ratio(own_sum, own_count),
+        "cross": ratio(cross_sum, cross_count),
+        "consistency": masked_mean(spread, consistent),
+        "observations": jnp.sum(own_count),
+    }
+
+
+def bundle_adjustment_loss(
+    coords: Array,
+    R: Array,
+    t: Array,
+    K: Array,
+    tracks: Array,
+    track_pixels: Array,
+    track_mask: Array,
+    config: LossConfig = DEFAULT_CONFIG,
+    pose_mask: Array | None = None,
+) -> Array:
+    """L_BA [] of one bundle = own + cross + ba_consistency_weight * consistency (see
+    :func:`bundle_adjustment_terms` for the arguments and each term)."""
+    terms = bundle_adjustment_terms(
+        coords, R, t, K, tracks, track_pixels, track_mask, config, pose_mask
+    )
+    return _combine_ba(terms, config)
+
+
+def _combine_ba(terms: dict[str, Array], config: LossConfig) -> Array:
+    return terms["own"] + terms["cross"] + config.ba_consistency_weight * terms["consistency"]
+
+
+def total_loss(l_angle: Array, l_trans: Array, l_ba: Array, config: LossConfig = DEFAULT_CONFIG):
+    """L_all = L_angle + beta * L_trans + gamma * L_BA (the paper's weights in config)."""
+    return l_angle + config.beta * l_trans + config.gamma * l_ba
+
+
+def bundle_loss(
+    coords: Array,
+    R: Array,
+    t: Array,
+    K: Array,
+    cam_to_world: Array,
+    tracks: Array,
+    track_pixels: Array,
+    track_mask: Array,
+    config: LossConfig = DEFAULT_CONFIG,
+    pose_mask: Array | None = None,
+) -> tuple[Array, dict[str, Array]]:
+    """L_all of one bundle and its parts.
+
+    Args: as :func:`bundle_adjustment_terms`, plus cam_to_world [n, 4, 4] ground-truth poses.
+    Returns:
+        (L_all [], metrics) with L_angle and L_trans averaged over the images with a usable
+        pose (pose_mask), L_BA over the bundle; metrics: l_all, l_angle, l_trans, l_ba, ba_own,
+        ba_cross, ba_consistency, rot_err_deg, t_err_cm (||t_gt - t||) and center_err_cm
+        (camera-centre distance), the last three means over posed images.
+        vmap it over bundles (and average) for a batch.
+    """
+    n = coords.shape[0]
+    chex.assert_shape(cam_to_world, (n, 4, 4))
+    posed = jnp.ones((n,), bool) if pose_mask is None else jnp.asarray(pose_mask, bool)
+    R_gt, t_gt = jax.vmap(geometry.world_to_cam_from_matrix)(
+        jnp.asarray(cam_to_world, coords.dtype)
+    )
+    angles = jax.vmap(angle_loss)(R_gt, R)
+    centers = jax.vmap(geometry.camera_center)(R, t)
+    centers_gt = jax.vmap(geometry.camera_center)(R_gt, t_gt)
+    trans = jax.vmap(translation_loss)(t_gt, t)
+    terms = bundle_adjustment_terms(
+        coords, R, t, K, tracks, track_pixels, track_mask, config, posed
+    )
+    l_ba = _combine_ba(terms, config)
+    l_angle, l_trans = masked_mean(angles, posed), masked_mean(trans, posed)
+    l_all = total_loss(l_angle, l_trans, l_ba, config)
+    metrics = {
+        "l_all": l_all,
+        "l_angle": l_angle,
+        "l_trans": l_trans,
+        "l_ba": l_ba,
+        "ba_own": terms["own"],
+        "ba_cross": terms["cross"],
+        "ba_consistency": terms["consistency"],
+        "rot_err_deg": 180.0 * l_angle,
+        "t_err_cm": 100.0 * l_trans,
+        "center_err_cm": 100.0 * masked_mean(safe_norm(centers - centers_gt), posed),
+    }
+    return l_all, metrics

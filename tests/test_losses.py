@@ -9,6 +9,7 @@ import pytest
 
 from sgl_jax import geometry, losses
 from sgl_jax.config import LossConfig
+from sgl_jax.pose import refine_pose
 
 H, W = 3, 4  # patches; the image is 24 x 32 px
 CFG = LossConfig(coord_clamp_m=0.5, repro_clamp_px=20.0, repro_soft_clamp_px=3.0, sigma_px=4.0)
@@ -276,3 +277,155 @@ def test_geometry_of_patch_errors_follows_channel_convention():
     errors, _ = losses.patch_reprojection_errors(jnp.asarray(coords), K, np.eye(4))
     assert int(np.argmin(np.asarray(errors[1, 2]))) == 5 * 8 + 3
     assert float(errors[1, 2, 5 * 8 + 3]) < 1e-4
+
+
+# ----------------------------------------------------------------------------- stage 2
+
+
+def test_angle_and_translation_losses_match_numpy_with_finite_gradients():
+    rng = np.random.default_rng(8)
+    for max_angle in [0.01, 1.0, 3.0]:
+        R_gt, R = _rotation(rng, np.pi), _rotation(rng, max_angle)
+        R = R @ R_gt
+        cos = np.clip((np.trace(R_gt.T @ R) - 1) / 2, -1, 1)
+        np.testing.assert_allclose(
+            losses.angle_loss(jnp.float32(R_gt), jnp.float32(R)),
+            np.arccos(cos) / np.pi,
+            atol=2e-5,
+        )
+    t_gt, t = rng.normal(size=3), rng.normal(size=3)
+    np.testing.assert_allclose(losses.translation_loss(t_gt, t), np.linalg.norm(t_gt - t), 1e-6)
+    R_gt = jnp.float32(_rotation(rng, np.pi))
+    g_angle = jax.grad(losses.angle_loss, argnums=1)(R_gt, R_gt)
+    g_trans = jax.grad(losses.translation_loss, argnums=1)(jnp.float32(t), jnp.float32(t))
+    assert np.all(np.isfinite(g_angle)) and np.all(np.isfinite(g_trans))
+
+
+def _two_view_bundle():
+    """Two cameras over a wall 3 m away; tracks through patch keypoints of image 0 whose exact
+    projections fall inside image 1 (one track per patch of image 1)."""
+    K = np.array([[30.0, 0.0, 15.3], [0.0, 33.0, 11.7], [0.0, 0.0, 1.0]])
+    R = np.stack([np.eye(3), _rotation(np.random.default_rng(9), 0.05)])
+    t = np.array([[0.0, 0.0, 0.0], [-0.3, 0.1, 0.05]])
+    coords = np.full((2, H, W, 3), 5.0)
+    tracks, pixels, seen = [], [], set()
+    for v in range(H):
+        for u in range(W):
+            p0 = np.array([8 * u + 2.5, 8 * v + 5.5])
+            X = np.linalg.inv(K) @ np.array([*p0, 1.0]) * 3.0  # camera 0 is the world frame
+            p1, _ = _project_np(K, R[1], t[1], X)
+            u1, v1 = int(p1[0] // 8), int(p1[1] // 8)
+            if not (0 <= u1 < W and 0 <= v1 < H) or (v1, u1) in seen:
+                continue
+            seen.add((v1, u1))
+            coords[0, v, u], coords[1, v1, u1] = X, X
+            tracks.append([v * W + u, v1 * W + u1])
+            pixels.append([p0, p1])
+    T = len(tracks)
+    return (
+        coords,
+        R,
+        t,
+        np.stack([K, K]),
+        np.array(tracks, np.int32),
+        np.array(pixels),
+        np.ones((T, 2), bool),
+    )
+
+
+ba_loss = jax.jit(losses.bundle_adjustment_loss, static_argnums=7)
+ba_terms = jax.jit(losses.bundle_adjustment_terms, static_argnums=7)
+
+
+def test_bundle_adjustment_loss_is_zero_for_exact_predictions_and_grows():
+    coords, R, t, K, tracks, pixels, mask = _two_view_bundle()
+    assert len(tracks) >= 6
+    f32 = [np.float32(a) for a in (R, t, K)]
+    direction = np.random.default_rng(10).normal(size=coords.shape)
+    values = []
+    for scale in [0.0, 0.003, 0.01, 0.03, 0.1]:
+        moved = np.float32(coords + scale * direction)
+        values.append(float(ba_loss(moved, *f32, tracks, np.float32(pixels), mask, CFG)))
+    assert values[0] < 1e-5
+    assert all(a < b for a, b in zip(values, values[1:], strict=False))
+    terms = ba_terms(np.float32(coords), *f32, tracks, np.float32(pixels), mask, CFG)
+    assert int(terms["observations"]) == 2 * len(tracks)
+    assert max(float(terms[k]) for k in ("own", "cross", "consistency")) < 1e-5
+
+
+def _numpy_ba(coords, R, t, K, tracks, pixels, mask, posed, cfg):
+    n, h, w = coords.shape[:3]
+    own, cross, spread = [], [], []
+    for T in range(tracks.shape[0]):
+        obs = [i for i in range(n) if mask[T, i] and 0 <= tracks[T, i] < h * w]
+        ys = {j: coords[j].reshape(-1, 3)[tracks[T, j]] for j in obs}
+        for i in obs:
+            if not posed[i]:
+                continue
+            for j in obs:
+                p, x = _project_np(K[i], R[i], t[i], ys[j])
+                if x[2] < cfg.min_depth_m:
+                    continue
+                cost = _soft_clamp_np(np.linalg.norm(p - pixels[T, i]), cfg.repro_soft_clamp_px)
+                (own if i == j else cross).append(cost)
+        if len(obs) >= 2:
+            mean = np.mean([ys[j] for j in obs], axis=0)
+            spread += [_soft_clamp_np(np.linalg.norm(mean - ys[i]), cfg.coord_clamp_m) for i in obs]
+    parts = [np.mean(x) if x else 0.0 for x in (own, cross, spread)]
+    return parts[0] + parts[1] + cfg.ba_consistency_weight * parts[2], parts
+
+
+def test_bundle_adjustment_loss_matches_a_numpy_loop():
+    rng = np.random.default_rng(11)
+    n, T = 3, 7
+    K = np.stack([_camera(rng)[0]] * n)
+    R = np.stack([_rotation(rng, 0.2) for _ in range(n)])
+    t = rng.normal(scale=0.2, size=(n, 3))
+    coords = rng.normal(scale=0.5, size=(n, H, W, 3)) + np.array([0.0, 0.0, 3.0])
+    coords[1, 0, 0] = [0.0, 0.0, -2.0]  # behind every camera
+    tracks = rng.integers(0, H * W, size=(T, n)).astype(np.int32)
+    tracks[0, 0] = 0
+    tracks[0, 1] = 0
+    tracks[2, 2] = -1  # absent despite the mask
+    mask = rng.random((T, n)) < 0.75
+    mask[0] = True
+    mask[3, 1:] = False  # a track seen once
+    pixels = rng.uniform(0, 32, size=(T, n, 2))
+    posed = np.array([True, True, False])
+    cfg = dataclasses.replace(CFG, ba_consistency_weight=2.0, coord_clamp_m=0.3)
+    expected, parts = _numpy_ba(coords, R, t, K, tracks, pixels, mask, posed, cfg)
+    args = [np.float32(a) for a in (coords, R, t, K)] + [tracks, np.float32(pixels), mask]
+    terms = jax.jit(losses.bundle_adjustment_terms, static_argnums=7)(*args, cfg, posed)
+    np.testing.assert_allclose(
+        [terms["own"], terms["cross"], terms["consistency"]], parts, rtol=2e-5
+    )
+    value = jax.jit(losses.bundle_adjustment_loss, static_argnums=7)(*args, cfg, posed)
+    np.testing.assert_allclose(value, expected, rtol=2e-5)
+
+
+def test_bundle_loss_through_the_differentiable_pose_has_finite_nonzero_gradient():
+    coords, R, t, K, tracks, pixels, mask = _two_view_bundle()
+    cam_to_world = np.stack([np.asarray(geometry.cam_to_world_matrix(R[i], t[i])) for i in (0, 1)])
+    # 2D side of each image's pose problem: where its exact patch points project.
+    targets = np.stack(
+        [[_project_np(K[i], R[i], t[i], X)[0] for X in coords[i].reshape(-1, 3)] for i in (0, 1)]
+    )
+    noisy = coords + np.random.default_rng(12).normal(scale=0.01, size=coords.shape)
+    R, t, K, cam_to_world, targets, pixels = map(
+        np.float32, (R, t, K, cam_to_world, targets, pixels)
+    )
+    refine_all = jax.vmap(lambda *a: refine_pose(*a, CFG))
+
+    def loss(c):
+        weights = jnp.ones(targets.shape[:2])
+        Rs, ts = refine_all(c.reshape(2, -1, 3), targets, weights, K, R, t)
+        return losses.bundle_loss(c, Rs, ts, K, cam_to_world, tracks, pixels, mask, CFG)
+
+    (value, metrics), grad = jax.jit(jax.value_and_grad(loss, has_aux=True))(np.float32(noisy))
+    assert np.isfinite(float(value)) and np.all(np.isfinite(grad))
+    assert np.abs(np.asarray(grad)).max() > 0 and float(metrics["l_trans"]) > 0
+    np.testing.assert_allclose(
+        value,
+        metrics["l_angle"] + CFG.beta * metrics["l_trans"] + CFG.gamma * metrics["l_ba"],
+        rtol=1e-6,
+    )
