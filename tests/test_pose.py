@@ -59,8 +59,8 @@ def test_converges_in_float32_and_ignores_zero_weight_outliers():
     weights[:8] = 0.0  # ... that RANSAC marked as such
     args = [np.float32(a) for a in (world, pix, weights, K, R0, t0)]
     R_hat, t_hat = refine(*args, CFG)
-    assert _rotation_error(R_hat, R) < 1e-4
-    assert np.max(np.abs(np.asarray(t_hat) - t)) < 1e-3
+    assert _rotation_error(R_hat, R) < 1e-5
+    assert np.max(np.abs(np.asarray(t_hat) - t)) < 1e-5
     # With every weight zero the start pose comes back unchanged.
     R_same, t_same = refine(*args[:2], np.zeros_like(weights), *args[3:], CFG)
     np.testing.assert_allclose(R_same, args[4], atol=1e-6)
