@@ -508,7 +508,14 @@ def is_colmap_scene(folder: str | Path) -> bool:
 class _ColmapSplit:
     """The images of one split, undistorted on load; ``load(i)`` reads frame i."""
 
-    def __init__(self, model: Model, images: list[Image], images_dir: Path, problems: Problems):
+    def __init__(
+        self,
+        model: Model,
+        images: list[Image],
+        images_dir: Path,
+        problems: Problems,
+        short_side: int | None,
+    ):
         self.model = model
         self.images, self.paths, self.names, self.K, self.dist = [], [], [], [], []
         sizes = {}
@@ -537,21 +544,35 @@ class _ColmapSplit:
                 "images of one split must share one size (batches have fixed shapes); found "
                 + ", ".join(f"{w}x{h} (e.g. {name})" for (w, h), name in sizes.items()),
             )
-        self.image_size = next(iter(sizes))
+        self.source_size = next(iter(sizes))
+        self.image_size = self.source_size
+        if short_side is not None:
+            factor = short_side / min(self.source_size)
+            self.image_size = tuple(int(round(n * factor)) for n in self.source_size)
+        # Continuous pixel coordinates scale by (sx, sy) exactly (the corner (0, 0) is fixed),
+        # so K and observations are scaled, the undistortion itself runs at source size.
+        self.scale = np.array(self.image_size, np.float64) / self.source_size
         self.cam_to_world = cam_to_world_from_colmap(
             np.stack([im.qvec for im in self.images]), np.stack([im.tvec for im in self.images])
         )
 
-    def needs_undistortion(self, index: int) -> bool:
-        return bool(np.any(self.dist[index]))
+    def needs_resampling(self, index: int) -> bool:
+        return bool(np.any(self.dist[index])) or self.image_size != self.source_size
+
+    def scaled_K(self, index: int) -> np.ndarray:
+        return np.diag([*self.scale, 1.0]) @ self.K[index]
 
     def load(self, index: int) -> Frame:
-        image = read_color(self.paths[index], self.image_size)
+        image = read_color(self.paths[index], self.source_size)
         K, dist = self.K[index], self.dist[index]
         pixels, points = image_observations(self.model, self.images[index], K, dist)
+        image = undistort_image(image, K, dist)
+        if self.image_size != self.source_size:
+            image = cv2.resize(image, self.image_size, interpolation=cv2.INTER_AREA)
+            pixels = (pixels * self.scale).astype(np.float32)
         return Frame(
-            image=undistort_image(image, K, dist),
-            K=K.copy(),
+            image=image,
+            K=self.scaled_K(index),
             cam_to_world=self.cam_to_world[index].copy(),
             depth=None,
             name=self.names[index],
@@ -566,12 +587,17 @@ def _open_splits(
     problems: Problems,
     test_every: int | None,
     test_list: str | Path | None,
+    short_side: int | None,
 ) -> dict[str, _ColmapSplit]:
+    if short_side is not None and short_side < 8:
+        raise ValueError(f"short_side must be at least one 8 px patch, got {short_side}")
     model = read_model(model_dir)
     by_name = {image.name: image for image in model.images.values()}
     names = split_images(list(by_name), test_every=test_every, test_list=test_list)
     return {
-        which: _ColmapSplit(model, [by_name[n] for n in names[which]], Path(images_dir), problems)
+        which: _ColmapSplit(
+            model, [by_name[n] for n in names[which]], Path(images_dir), problems, short_side
+        )
         for which in ("train", "test")
     }
 
@@ -583,18 +609,21 @@ def open_colmap(
     *,
     test_every: int | None = None,
     test_list: str | Path | None = None,
+    short_side: int | None = None,
 ) -> dict[str, FrameList]:
     """Both splits of a COLMAP model over ``images_dir``, undistorted to pinhole on load.
 
     Frames carry the model's pinhole K, camera-to-world poses, no depth, and the undistorted
     observations of triangulated points as ``sparse_pixels`` / ``sparse_points``.
+    ``short_side``: images are resized (after undistortion) so their short side has this many
+    pixels, K and observations scaled to match; None keeps the model's resolution.
     """
-    splits = _open_splits(model_dir, images_dir, problems, test_every, test_list)
+    splits = _open_splits(model_dir, images_dir, problems, test_every, test_list, short_side)
     return {
         which: FrameList(
             names=split.names,
             cam_to_world=split.cam_to_world,
-            intrinsics=np.stack(split.K),
+            intrinsics=np.stack([split.scaled_K(i) for i in range(len(split.names))]),
             load=split.load,
             image_size=split.image_size,
             has_depth=False,
@@ -604,19 +633,25 @@ def open_colmap(
 
 
 def open_colmap_scene(
-    folder: str | Path, problems: Problems, *, test_every: int | None = None
+    folder: str | Path,
+    problems: Problems,
+    *,
+    test_every: int | None = None,
+    short_side: int | None = None,
 ) -> dict[str, FrameList]:
     """A COLMAP project folder (``images/`` + ``sparse/[0/]``) as splits: ``test_list.txt``
-    beside them names the test images, else every ``test_every``-th (default 8) image is one."""
+    beside them names the test images, else every ``test_every``-th (default 8) image is one.
+    ``short_side`` as in :func:`open_colmap`."""
     folder = Path(folder)
     model_dir = find_model_dir(folder)
     if model_dir is None or not (folder / "images").is_dir():
         raise DataError(folder, "not a COLMAP project (need images/ and sparse/0 or sparse/)")
     test_list = folder / TEST_LIST_FILE
+    images = folder / "images"
     if test_list.is_file() and test_every is None:
-        return open_colmap(model_dir, folder / "images", problems, test_list=test_list)
+        return open_colmap(model_dir, images, problems, test_list=test_list, short_side=short_side)
     every = DEFAULT_TEST_EVERY if test_every is None else test_every
-    return open_colmap(model_dir, folder / "images", problems, test_every=every)
+    return open_colmap(model_dir, images, problems, test_every=every, short_side=short_side)
 
 
 def import_colmap(
@@ -627,15 +662,16 @@ def import_colmap(
     *,
     test_every: int | None = None,
     test_list: str | Path | None = None,
+    short_side: int | None = None,
 ) -> dict[str, int]:
     """Writes a COLMAP model as a DSAC*/ACE-layout scene at ``out``; returns frames per split.
 
-    Distorted images are undistorted and written as PNG; images of pinhole cameras are copied
-    unchanged. Each frame gets its pose, full 3x3 K and ``sparse/`` observations. Frame names
-    are the image paths without extension, ``/`` replaced by ``-``.
+    Distorted or resized (``short_side``, as in :func:`open_colmap`) images are written as
+    PNG; the others are copied unchanged. Each frame gets its pose, full 3x3 K and ``sparse/``
+    observations. Frame names are the image paths without extension, ``/`` replaced by ``-``.
     """
     out = Path(out)
-    splits = _open_splits(model_dir, images_dir, problems, test_every, test_list)
+    splits = _open_splits(model_dir, images_dir, problems, test_every, test_list, short_side)
     seen: dict[str, str] = {}
     counts = {}
     for which, split in splits.items():
@@ -653,8 +689,8 @@ def import_colmap(
                 name,
                 frame.cam_to_world,
                 frame.K,
-                image=frame.image if split.needs_undistortion(index) else None,
-                image_file=None if split.needs_undistortion(index) else split.paths[index],
+                image=frame.image if split.needs_resampling(index) else None,
+                image_file=None if split.needs_resampling(index) else split.paths[index],
                 sparse_pixels=frame.sparse_pixels,
                 sparse_points=frame.sparse_points,
             )

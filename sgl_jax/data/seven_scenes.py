@@ -24,6 +24,7 @@ from sgl_jax.data.records import (
     read_depth_mm,
     read_pose,
 )
+from sgl_jax.data.targets import splat_nearest
 from sgl_jax.geometry import PIXEL_CENTER_OFFSET, intrinsics
 
 # The published calibration, stated for 640x480 images; other sizes scale it.
@@ -55,19 +56,18 @@ def register_depth(
     """
     rows, cols = np.nonzero(depth > 0)
     z = depth[rows, cols].astype(np.float64)
-    pixels = np.stack([cols, rows, np.ones_like(cols)], axis=0).astype(np.float64)
-    pixels[:2] += PIXEL_CENTER_OFFSET
-    # z cancels between back-projection and projection, so the map is the homography
-    # K_color K_depth^-1 applied to pixel centres; depth values are unchanged.
-    mapped = (K_color @ np.linalg.inv(K_depth)) @ pixels
-    x = np.floor(mapped[0] / mapped[2]).astype(np.int64)
-    y = np.floor(mapped[1] / mapped[2]).astype(np.int64)
-    width, height = color_size
-    inside = (x >= 0) & (x < width) & (y >= 0) & (y < height)
-    out = np.full(height * width, np.inf)
-    np.minimum.at(out, y[inside] * width + x[inside], z[inside])
-    out[np.isinf(out)] = 0.0
-    return out.reshape(height, width).astype(np.float32)
+    u, v = cols + PIXEL_CENTER_OFFSET, rows + PIXEL_CENTER_OFFSET
+    # Row-wise 3x3 products: a (3, 3) @ (3, N) matmul goes through threaded BLAS, which is
+    # many times slower than these elementwise ops on a busy machine.
+    Kd = np.linalg.inv(K_depth)
+    points = [(Kd[i, 0] * u + Kd[i, 1] * v + Kd[i, 2]) * z for i in range(3)]
+    image = [
+        K_color[i, 0] * points[0] + K_color[i, 1] * points[1] + K_color[i, 2] * points[2]
+        for i in range(3)
+    ]
+    x = np.floor(image[0] / image[2]).astype(np.int64)
+    y = np.floor(image[1] / image[2]).astype(np.int64)
+    return splat_nearest(x, y, z, color_size)
 
 
 def parse_split_file(path: Path, problems: Problems) -> list[int]:

@@ -1,0 +1,132 @@
+"""The dataset doctor behind ``bin/check-data``: load every frame of a scene and report.
+
+``check_scene`` returns a JSON-ready dict: layout, frame counts, image size, K of the first
+frame, the valid-depth fraction, the bounds of the training scene coordinates, the cross-view
+consistency of depth + poses + intrinsics, and the bad frames.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from sgl_jax.data.records import DataError, Frame
+from sgl_jax.data.scene import open_scene
+from sgl_jax.data.targets import scene_coordinates
+
+
+def cross_view_distances(frame_a: Frame, frame_b: Frame) -> np.ndarray:
+    """Distances [M] (metres) between A's scene coordinates and B's at the pixels they land on.
+
+    A's valid points are projected into B with B's pose and K; B's scene coordinate of the
+    pixel containing each projection (where valid) is compared with A's point.
+    """
+    points_a, valid_a = scene_coordinates(frame_a.depth, frame_a.K, frame_a.cam_to_world)
+    points_b, valid_b = scene_coordinates(frame_b.depth, frame_b.K, frame_b.cam_to_world)
+    world = points_a[valid_a].astype(np.float64)
+    R, centre = frame_b.cam_to_world[:3, :3], frame_b.cam_to_world[:3, 3]
+    camera = (world - centre) @ R
+    front = camera[:, 2] > 1e-6
+    pixels = camera[front] @ frame_b.K.T
+    x = np.floor(pixels[:, 0] / pixels[:, 2]).astype(np.int64)
+    y = np.floor(pixels[:, 1] / pixels[:, 2]).astype(np.int64)
+    height, width = valid_b.shape
+    inside = (x >= 0) & (x < width) & (y >= 0) & (y < height)
+    x, y, world = x[inside], y[inside], world[front][inside]
+    seen = valid_b[y, x]
+    return np.linalg.norm(world[seen] - points_b[y[seen], x[seen]], axis=1)
+
+
+def neighbour_pairs(names: list[str], gap: int, max_pairs: int) -> list[tuple[int, int]]:
+    """Pairs (i, j) of frames ``gap`` apart in one sequence (less in short sequences), at most
+    ``max_pairs``, evenly spread. Adjacent 30 Hz frames barely move, which hides intrinsics or
+    registration errors; a third of a second apart they show."""
+    sequences: dict[str, list[int]] = {}
+    for index, frame_name in enumerate(names):
+        sequences.setdefault(frame_name.split("/")[0], []).append(index)
+    pairs = []
+    for members in sequences.values():
+        step = min(gap, len(members) - 1)
+        pairs += [(members[k], members[k + step]) for k in range(len(members) - step) if step > 0]
+    if len(pairs) > max_pairs:
+        pairs = [pairs[int(k)] for k in np.linspace(0, len(pairs) - 1, max_pairs)]
+    return pairs
+
+
+def check_scene(
+    name: str,
+    data_root: str | Path | None = None,
+    *,
+    depth_dir: str | Path | None = None,
+    max_pairs: int = 20,
+    pair_gap: int = 10,
+    points_per_frame: int = 2000,
+    progress: bool = True,
+) -> dict:
+    """Loads every frame of scene ``name`` and returns the report (see module doc).
+
+    Bad frames are listed, not raised. ``cross_view_depth_error_cm``: median of
+    :func:`cross_view_distances` pooled over up to ``max_pairs`` pairs of training frames
+    ``pair_gap`` apart in one sequence (:func:`neighbour_pairs`), in cm; ``None`` without
+    dense depth. ``scene_bounds`` uses up to ``points_per_frame`` random
+    valid points per training frame (fixed seed).
+    """
+    scene = open_scene(name, data_root, skip_bad_frames=True, depth_dir=depth_dir)
+    bad = [dict(file=path, problem=problem) for path, problem in scene.bad_frames]
+    train, test = scene.split("train"), scene.split("test")
+    rng = np.random.default_rng(0)
+    valid_fractions, bound_points, distances = [], [], []
+    total = len(train) + len(test)
+    with tqdm(total=total, disable=not progress, desc=f"checking {name}", unit="frame") as bar:
+        for which, frames in (("train", train), ("test", test)):
+            for index in range(len(frames)):
+                bar.update(1)
+                try:
+                    frame = frames[index]
+                except DataError as error:
+                    bad.append(dict(file=error.path, problem=error.problem))
+                    continue
+                if frame.depth is not None:
+                    valid_fractions.append(float(np.mean(frame.depth > 0)))
+                if which != "train":
+                    continue
+                if frame.depth is not None:
+                    points, valid = scene_coordinates(frame.depth, frame.K, frame.cam_to_world)
+                    points = points[valid]
+                else:
+                    points = frame.sparse_points if frame.sparse_points is not None else None
+                if points is not None and len(points):
+                    take = rng.choice(len(points), min(points_per_frame, len(points)), False)
+                    bound_points.append(np.asarray(points)[take])
+    if train.has_depth:
+        for a, b in tqdm(
+            neighbour_pairs(train.names, pair_gap, max_pairs),
+            disable=not progress,
+            desc="cross-view check",
+            unit="pair",
+        ):
+            try:
+                distances.append(cross_view_distances(train[a], train[b]))
+            except DataError:
+                continue  # already listed as bad
+    first = train.K(0)
+    bounds = np.concatenate(bound_points) if bound_points else None
+    cross = np.concatenate(distances) if distances else np.zeros(0)
+    return {
+        "scene": name,
+        "root": str(scene.root),
+        "layout": scene.layout,
+        "train_frames": len(train),
+        "test_frames": len(test),
+        "image_size": list(train.image_size),
+        "K": first.tolist(),
+        "valid_depth_fraction": float(np.mean(valid_fractions)) if valid_fractions else None,
+        "scene_bounds": None
+        if bounds is None
+        else {"min": bounds.min(axis=0).tolist(), "max": bounds.max(axis=0).tolist()},
+        "cross_view_depth_error_cm": float(np.median(cross) * 100.0) if len(cross) else None,
+        "cross_view_pairs": len(distances),
+        "bad_frames": bad,
+    }

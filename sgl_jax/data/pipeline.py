@@ -1,0 +1,187 @@
+"""Training batches: fixed-shape NumPy dicts, a pure function of (seed, step), prefetched.
+
+``make_batch(frames, config, batch_size, seed, step)`` builds batch ``step``; the order is an
+epoch-wise permutation drawn from (seed, epoch) and each slot's augmentation from
+(seed, step, slot), so a run resumed at step s sees exactly what an unbroken run sees.
+``BatchIterator`` runs ``make_batch`` for consecutive steps in a background thread (frames of
+a batch are decoded by ``config.loader_threads`` threads; OpenCV and NumPy release the GIL).
+
+Batch keys: image [B, H, W, 3] uint8, K [B, 3, 3] float32, cam_to_world [B, 4, 4] float32,
+coords [B, h, w, 64, 3] float32, valid [B, h, w, 64] bool, has_depth [B] bool, index [B]
+int32. Frames without dense depth (Cambridge) get their SfM points as sparse targets in
+``coords``/``valid`` (has_depth False); frames with neither have no valid target.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from sgl_jax.config import DataConfig
+from sgl_jax.data.augment import augment_frame, output_size
+from sgl_jax.data.records import LOG, DataError, Frame, FrameList
+from sgl_jax.data.targets import patch_targets, sparse_depth
+
+_ORDER_STREAM, _AUGMENT_STREAM = 0, 1  # independent RNG streams per seed
+
+
+def batch_indices(
+    num_frames: int, batch_size: int, seed: int, step: int, shuffle: bool = True
+) -> np.ndarray:
+    """Frame indices [B] int of batch ``step``: a fresh permutation of all frames per epoch."""
+    if num_frames <= 0:
+        raise ValueError("the split has no frames")
+    positions = step * batch_size + np.arange(batch_size)
+    if not shuffle:
+        return positions % num_frames
+    epochs, offsets = np.divmod(positions, num_frames)
+    out = np.empty(batch_size, dtype=np.int64)
+    for epoch in np.unique(epochs):
+        order = np.random.default_rng([seed, _ORDER_STREAM, int(epoch)]).permutation(num_frames)
+        out[epochs == epoch] = order[offsets[epochs == epoch]]
+    return out
+
+
+def _load(frames: FrameList, index: int, skip: bool) -> tuple[int, Frame]:
+    """Frame ``index``, or with ``skip`` the next loadable one (logged)."""
+    for attempt in range(len(frames)):
+        candidate = (index + attempt) % len(frames)
+        try:
+            return candidate, frames[candidate]
+        except DataError as error:
+            if not skip:
+                raise
+            LOG.warning("skipping bad frame %s: %s", frames.names[candidate], error)
+    raise DataError(frames.names[index], "no frame of the split could be loaded")
+
+
+def frame_example(
+    frame: Frame,
+    config: DataConfig,
+    rng: np.random.Generator | None,
+    patch_size: int = 8,
+) -> dict[str, np.ndarray]:
+    """One example (the batch keys without the batch axis, no index) of a frame.
+
+    ``rng=None``: no augmentation, only the resize/crop to the configured size.
+    """
+    size = (frame.image.shape[1], frame.image.shape[0])
+    if frame.depth is not None:
+        depth = frame.depth
+    elif frame.sparse_points is not None and len(frame.sparse_points):
+        depth = sparse_depth(frame.sparse_pixels, frame.sparse_points, frame.cam_to_world, size)
+    else:
+        depth = np.zeros(size[::-1], np.float32)
+    image, depth, K, pose = augment_frame(
+        frame.image,
+        depth,
+        frame.K,
+        frame.cam_to_world,
+        output_size(config, patch_size),
+        config,
+        rng,
+    )
+    coords, valid = patch_targets(depth, K, pose, patch_size)
+    return dict(
+        image=image,
+        K=K.astype(np.float32),
+        cam_to_world=pose.astype(np.float32),
+        coords=coords,
+        valid=valid,
+        has_depth=np.bool_(frame.depth is not None),
+    )
+
+
+def make_batch(
+    frames: FrameList,
+    config: DataConfig,
+    batch_size: int,
+    seed: int,
+    step: int,
+    *,
+    augment: bool | None = None,
+    shuffle: bool = True,
+    pool: ThreadPoolExecutor | None = None,
+) -> dict[str, np.ndarray]:
+    """Batch ``step`` (see module doc); ``augment`` defaults to ``config.augment``."""
+    augment = config.augment if augment is None else augment
+    indices = batch_indices(len(frames), batch_size, seed, step, shuffle)
+
+    def example(slot: int) -> dict[str, np.ndarray]:
+        index, frame = _load(frames, int(indices[slot]), config.skip_bad_frames)
+        rng = np.random.default_rng([seed, _AUGMENT_STREAM, step, slot]) if augment else None
+        return dict(frame_example(frame, config, rng), index=np.int32(index))
+
+    slots = range(batch_size)
+    examples = list(pool.map(example, slots)) if pool is not None else [example(s) for s in slots]
+    return {key: np.stack([e[key] for e in examples]) for key in examples[0]}
+
+
+class BatchIterator(Iterator[dict[str, np.ndarray]]):
+    """Yields ``make_batch(..., step)`` for step = start_step, start_step + 1, ... forever.
+
+    A background thread keeps up to ``config.prefetch`` batches ready; errors raised while
+    building a batch are re-raised by ``next``. ``step`` is the step of the next batch.
+    Use as a context manager or call ``close()``.
+    """
+
+    def __init__(
+        self,
+        frames: FrameList,
+        config: DataConfig,
+        batch_size: int,
+        seed: int = 0,
+        start_step: int = 0,
+        *,
+        augment: bool | None = None,
+        shuffle: bool = True,
+    ) -> None:
+        self.step = start_step
+        self._queue: queue.Queue = queue.Queue(maxsize=max(1, config.prefetch))
+        self._stop = threading.Event()
+        self._pool = ThreadPoolExecutor(max_workers=max(1, config.loader_threads))
+        self._args = (frames, config, batch_size, seed)
+        self._options = dict(augment=augment, shuffle=shuffle, pool=self._pool)
+        self._thread = threading.Thread(target=self._produce, args=(start_step,), daemon=True)
+        self._thread.start()
+
+    def _produce(self, step: int) -> None:
+        while not self._stop.is_set():
+            try:
+                item = (make_batch(*self._args, step, **self._options), None)
+            except Exception as error:  # handed to the consumer, which re-raises it
+                item = (None, error)
+            while not self._stop.is_set():
+                try:
+                    self._queue.put(item, timeout=0.1)
+                    break
+                except queue.Full:
+                    continue
+            if item[1] is not None:
+                return
+            step += 1
+
+    def __next__(self) -> dict[str, np.ndarray]:
+        if self._stop.is_set():
+            raise StopIteration
+        batch, error = self._queue.get()
+        if error is not None:
+            self.close()
+            raise error
+        self.step += 1
+        return batch
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=10)
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
+    def __enter__(self) -> BatchIterator:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,118 @@
+"""Ground-truth scene coordinates from depth and pose, arranged per network patch.
+
+``patch_targets`` gives, for output cell (v, u) and confidence channel k, the world point seen
+by the centre of pixel (x, y) = (8u + k % 8, 8v + k // 8) — the channel order of
+``sgl_jax.geometry``. Functions accept NumPy arrays (host pipeline) or JAX arrays (then they
+trace: jit/vmap-able).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sgl_jax.geometry import PIXEL_CENTER_OFFSET
+
+
+def _xp(*arrays):
+    return jnp if any(isinstance(a, jax.Array) for a in arrays) else np
+
+
+def scene_coordinates(depth, K, cam_to_world):
+    """World points [H, W, 3] float32 and validity [H, W] bool of a depth map.
+
+    depth [H, W] metres (0 = invalid) in the camera of ``K`` [3, 3]; cam_to_world [4, 4].
+    Each pixel is back-projected through its centre (x + 0.5, y + 0.5).
+    """
+    xp = _xp(depth, K, cam_to_world)
+    height, width = depth.shape
+    ys, xs = xp.meshgrid(xp.arange(height), xp.arange(width), indexing="ij")
+    xs = xs.astype(xp.float32) + xp.float32(PIXEL_CENTER_OFFSET)
+    ys = ys.astype(xp.float32) + xp.float32(PIXEL_CENTER_OFFSET)
+    pose = xp.asarray(cam_to_world)
+    # M = R K^-1 maps a pixel to its world-axis ray at unit depth; written out per row because
+    # NumPy's small matmuls go through threaded BLAS, which is slow on a busy machine.
+    M = (pose[:3, :3] @ xp.linalg.inv(xp.asarray(K, pose.dtype))).astype(xp.float32)
+    centre = pose[:3, 3].astype(xp.float32)
+    z = depth.astype(xp.float32)
+    points = xp.stack(
+        [(M[i, 0] * xs + M[i, 1] * ys + M[i, 2]) * z + centre[i] for i in range(3)], axis=-1
+    )
+    valid = depth > 0
+    points = xp.where(valid[..., None], points, 0.0).astype(xp.float32)
+    return points, valid
+
+
+def to_patches(array, patch_size: int = 8):
+    """[H, W, ...] -> [H/P, W/P, P*P, ...] in channel order (k = row * P + col in the patch).
+
+    Rows/columns beyond the last whole patch are cropped (bottom/right).
+    """
+    grid_h, grid_w = array.shape[0] // patch_size, array.shape[1] // patch_size
+    rest = array.shape[2:]
+    cropped = array[: grid_h * patch_size, : grid_w * patch_size]
+    blocks = cropped.reshape((grid_h, patch_size, grid_w, patch_size) + rest)
+    order = (0, 2, 1, 3) + tuple(range(4, 4 + len(rest)))
+    return blocks.transpose(order).reshape((grid_h, grid_w, patch_size * patch_size) + rest)
+
+
+def patch_targets(depth, K, cam_to_world, patch_size: int = 8):
+    """(coords [h, w, P*P, 3] float32 world, valid [h, w, P*P] bool) of a depth map.
+
+    depth [H, W] float32 metres in the colour camera (0 = invalid); K [3, 3]; cam_to_world
+    [4, 4]; h = H // P, w = W // P. Invalid targets hold 0 and valid False.
+    """
+    points, valid = scene_coordinates(depth, K, cam_to_world)
+    return to_patches(points, patch_size), to_patches(valid, patch_size)
+
+
+def splat_nearest(x: np.ndarray, y: np.ndarray, z: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Depth map [H, W] float32 (0 = empty) of points at integer pixels (x, y) with depth z.
+
+    Points outside the image are dropped; where several share a pixel the nearest wins.
+    """
+    width, height = size
+    inside = (x >= 0) & (x < width) & (y >= 0) & (y < height) & (z > 0)
+    out = np.full(height * width, np.inf)
+    np.minimum.at(out, y[inside] * width + x[inside], z[inside])
+    out[np.isinf(out)] = 0.0
+    return out.reshape(height, width).astype(np.float32)
+
+
+def sparse_depth(
+    pixels: np.ndarray, points: np.ndarray, cam_to_world: np.ndarray, size: tuple[int, int]
+) -> np.ndarray:
+    """Depth [H, W] float32 of SfM points [M, 3] measured at pixels [M, 2] (x, y), 0 elsewhere.
+
+    Each point's camera depth goes to the pixel containing its measurement, so the target
+    derived from it back-projects through that pixel's centre (within half a pixel of the
+    measurement).
+    """
+    R, centre = cam_to_world[:3, :3], cam_to_world[:3, 3]
+    z = (np.asarray(points, np.float64) - centre) @ R[:, 2]
+    cells = np.floor(np.asarray(pixels, np.float64)).astype(np.int64)
+    return splat_nearest(cells[:, 0], cells[:, 1], z, size)
+
+
+def mean_scene_coordinate(frames, max_frames: int = 50) -> np.ndarray:
+    """Mean [3] float64 of the valid scene coordinates of up to ``max_frames`` evenly spaced
+    frames of a FrameList (dense depth, else sparse points): the network's ``scene_center``."""
+    indices = np.unique(np.linspace(0, len(frames) - 1, min(max_frames, len(frames))).astype(int))
+    total, count = np.zeros(3), 0
+    for index in indices:
+        frame = frames[index]
+        if frame.depth is not None:
+            points, valid = scene_coordinates(frame.depth, frame.K, frame.cam_to_world)
+            selected = points[valid].astype(np.float64)
+        elif frame.sparse_points is not None:
+            selected = frame.sparse_points
+        else:
+            continue
+        total += selected.sum(axis=0)
+        count += len(selected)
+    if count == 0:
+        raise ValueError(
+            "no valid scene coordinates in the sampled frames (no depth, no SfM points)"
+        )
+    return total / count
