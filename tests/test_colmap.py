@@ -274,17 +274,19 @@ def check_frame_reprojects(frame) -> None:
     np.testing.assert_allclose(frame.sparse_pixels, projected, atol=1e-4)
 
 
-def test_colmap_project_opens_as_scene(tmp_path):
+@pytest.mark.parametrize("short_side", [None, 30])
+def test_colmap_project_opens_as_scene(tmp_path, short_side):
     write_project(tmp_path, "txt")
     assert colmap.is_colmap_scene(tmp_path)
     (tmp_path / colmap.TEST_LIST_FILE).write_text("seq a/img_002.png\n")
-    splits = colmap.open_colmap_scene(tmp_path, Problems(skip=False))
+    splits = colmap.open_colmap_scene(tmp_path, Problems(skip=False), short_side=short_side)
     assert splits["test"].names == ["seq a/img_002"] and len(splits["train"]) == 4
+    size = (WIDTH, HEIGHT) if short_side is None else (40, 30)
     for frames in splits.values():
-        assert not frames.has_depth and frames.image_size == (WIDTH, HEIGHT)
+        assert not frames.has_depth and frames.image_size == size
         for i in range(len(frames)):
             frame = frames[i]
-            assert frame.image.shape == (HEIGHT, WIDTH, 3) and frame.depth is None
+            assert frame.image.shape == (size[1], size[0], 3) and frame.depth is None
             np.testing.assert_array_equal(frame.K, frames.K(i))
             check_frame_reprojects(frame)
 
