@@ -1,16 +1,24 @@
 """The DSAC*/ACE layout: files written here by hand (DSAC* naming) and by write_frame."""
 
+import json
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
+from test_colmap import write_project  # tests/ is on sys.path under pytest
 
 from sgl_jax import geometry
 from sgl_jax.data import dsac_layout
 from sgl_jax.data.records import DataError, Problems
+from sgl_jax.data.scene import detect_layout
+from sgl_jax.data.seven_scenes import open_seven_scenes
+from sgl_jax.data.synthetic import SyntheticSceneConfig, make_scene
 
+REPO = Path(__file__).resolve().parents[1]
 WIDTH, HEIGHT = 40, 24
 
 
@@ -112,3 +120,92 @@ def test_write_frame_round_trip(tmp_path):
     assert splits["test"][0].depth is None
     with pytest.raises(ValueError, match="without '/'"):
         dsac_layout.write_frame(tmp_path, "train", "x/y", pose, K, image=image)
+
+
+def test_general_K_scene_gives_exactly_reprojecting_patch_targets(tmp_path):
+    """fx != fy, principal point far off centre: targets from the written-and-read scene
+    project back (NumPy pinhole) onto the centres of their pixels, on host and under jit."""
+    import jax
+    import jax.numpy as jnp
+
+    from sgl_jax.data.targets import patch_targets
+
+    rng = np.random.default_rng(5)
+    height, width = 32, 48
+    K = geometry.intrinsics(61.0, 43.5, 30.25, 9.75)
+    pose = random_pose(rng)
+    depth = rng.uniform(1.0, 6.0, (height, width)).astype(np.float32)
+    depth[5, 7] = 0.0
+    image = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
+    dsac_layout.write_frame(tmp_path, "train", "f", pose, K, image=image, depth_m=depth)
+    frame = dsac_layout.open_dsac_layout(tmp_path, Problems(skip=False))["train"][0]
+    np.testing.assert_array_equal(frame.K, K)
+    centres = np.asarray(geometry.patch_pixel_centers(height // 8, width // 8), np.float64)
+    host = patch_targets(frame.depth, frame.K, frame.cam_to_world)
+    traced = jax.jit(patch_targets)(
+        jnp.asarray(frame.depth), jnp.asarray(frame.K, jnp.float32), jnp.asarray(pose, jnp.float32)
+    )
+    for coords, valid in (host, traced):
+        coords, valid = np.asarray(coords, np.float64), np.asarray(valid)
+        assert valid.sum() == height * width - 1 and not valid[0, 0, 5 * 8 + 7]
+        cam = (coords[valid] - pose[:3, 3]) @ pose[:3, :3]
+        projected = cam[:, :2] / cam[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
+        np.testing.assert_allclose(projected, centres[valid], atol=2e-3)
+        cols, rows = np.floor(centres[valid]).astype(int).T
+        np.testing.assert_allclose(cam[:, 2], frame.depth[rows, cols], rtol=1e-5)
+
+
+def run_check_data(scene: str, data_root: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, str(REPO / "bin" / "check-data"), "--scene", scene,
+         "--data-root", str(data_root)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+
+
+def require_detected(folder: Path, result: subprocess.CompletedProcess) -> None:
+    """Until open_scene knows the layout, check-data must fail with 'unknown layout'."""
+    try:
+        detect_layout(folder)
+    except ValueError:
+        assert result.returncode == 1 and "unknown layout" in result.stderr, result.stderr
+        pytest.xfail(f"open_scene does not detect {folder.name}'s layout yet (lead to wire)")
+
+
+def test_scenes_in_each_layout_pass_check_data(tmp_path):
+    """A synthetic 7-Scenes scene, the same frames rewritten in the DSAC*/ACE layout, and a
+    COLMAP project: check-data accepts each, and the rewritten scene is as consistent."""
+    data = tmp_path / "data"
+    small = SyntheticSceneConfig(
+        width=64, height=48, train_sequences=1, train_frames=4, test_sequences=1, test_frames=2
+    )
+    make_scene(data / "room", small, seed=0, workers=1, progress=False)
+    for which, frames in open_seven_scenes(data / "room", Problems(skip=False)).items():
+        for i in range(len(frames)):
+            f = frames[i]
+            name = f.name.replace("/", "-")
+            dsac_layout.write_frame(
+                data / "room_dsac", which, name, f.cam_to_world, f.K, image=f.image, depth_m=f.depth
+            )
+    write_project(data / "colmap_project", "txt")
+    results = {name: run_check_data(name, data) for name in ("room", "room_dsac", "colmap_project")}
+    assert results["room"].returncode == 0, results["room"].stderr
+    original = json.loads(results["room"].stdout)
+    for name, layout in (("room_dsac", "dsac"), ("colmap_project", "colmap")):
+        require_detected(data / name, results[name])
+        assert results[name].returncode == 0, results[name].stderr
+        report = json.loads(results[name].stdout)
+        assert report["layout"] == layout and report["bad_frames"] == []
+        if name == "room_dsac":
+            for key in ("train_frames", "test_frames", "image_size", "K"):
+                assert report[key] == original[key], key
+            # Depth is stored in whole millimetres: bounds move by under a millimetre.
+            for side in ("min", "max"):
+                np.testing.assert_allclose(
+                    report["scene_bounds"][side], original["scene_bounds"][side], atol=1e-3
+                )
+            # DSAC*-layout names ("seq-01-frame-000000") must still give neighbouring pairs.
+            assert report["cross_view_pairs"] == original["cross_view_pairs"], "pairs by name"
+            if original["cross_view_depth_error_cm"] is not None:
+                error = report["cross_view_depth_error_cm"]
+                assert abs(error - original["cross_view_depth_error_cm"]) < 0.1
