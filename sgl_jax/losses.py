@@ -134,7 +134,7 @@ def _reprojection_terms(coords, K, cam_to_world, config: LossConfig):
     half = PAPER_PATCH_SIZE / 2.0
     centre = (geometry.patch_origins(h, w, PAPER_PATCH_SIZE) + half).astype(coords.dtype)
     fallback = geometry.backproject(
-        K.astype(coords.dtype), centre, jnp.full((h, w), config.target_depth_m, coords.dtype)
+        jnp.asarray(K, coords.dtype), centre, jnp.full((h, w), config.target_depth_m, coords.dtype)
     )
     pull = jnp.sum(jnp.abs(points_cam - fallback), axis=-1)
     per_patch = jnp.where(ok, soft_clamp(nearest, config.repro_soft_clamp_px), pull)
