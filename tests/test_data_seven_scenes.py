@@ -1,0 +1,241 @@
+"""7-Scenes loader: layout, poses, depth re-registration, bad data, discovery, real samples."""
+
+import logging
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from test_data_fixtures import write_seven_scenes
+
+from sgl_jax.data import DataError, check_scene, find_scene, open_scene
+from sgl_jax.data.check import cross_view_distances
+from sgl_jax.data.records import read_depth_mm, read_pose
+from sgl_jax.data.seven_scenes import camera_intrinsics, register_depth
+
+
+def test_reads_layout_poses_and_scaled_intrinsics(tmp_path):
+    poses = write_seven_scenes(tmp_path / "room", size=(32, 24), train=(1, 2), test=(3,))
+    scene = open_scene("room", tmp_path)
+    train, test = scene.split("train"), scene.split("test")
+    assert scene.layout == "7scenes"
+    assert train.names == [
+        "seq-01/frame-000000",
+        "seq-01/frame-000001",
+        "seq-02/frame-000000",
+        "seq-02/frame-000001",
+    ]
+    assert test.names == ["seq-03/frame-000000", "seq-03/frame-000001"]
+    for frames in (train, test):
+        for i, name in enumerate(frames.names):
+            np.testing.assert_allclose(frames.cam_to_world[i], poses[name], atol=1e-6)
+    # 7-Scenes' 525 / (320, 240) at 640x480, scaled to 32x24
+    np.testing.assert_allclose(train.K(0), [[26.25, 0, 16], [0, 26.25, 12], [0, 0, 1]])
+    frame = train[1]
+    assert frame.image.shape == (24, 32, 3) and frame.image.dtype == np.uint8
+    assert frame.depth.shape == (24, 32) and frame.depth.dtype == np.float32
+    assert frame.name == "seq-01/frame-000001" and frame.sparse_points is None
+    raw = cv2.imread(str(tmp_path / "room/seq-01/frame-000001.color.png"))
+    np.testing.assert_array_equal(frame.image, raw[..., ::-1])  # RGB
+
+
+def test_pose_parser_reads_tabs_and_three_digit_exponents(tmp_path):
+    path = tmp_path / "frame-000000.pose.txt"
+    path.write_text(
+        "  1.0000000e+000\t  0.0000000e+000\t  0.0000000e+000\t -9.1287065e-001\t\n"
+        "  0.0000000e+000\t  1.0000000e+000\t  0.0000000e+000\t -3.4388667e-001\t\n"
+        "  0.0000000e+000\t  0.0000000e+000\t  1.0000000e+000\t  7.5986093e-001\t\n"
+        "  0.0000000e+000\t  0.0000000e+000\t  0.0000000e+000\t  1.0000000e+000\t\n"
+    )
+    pose = read_pose(path)
+    np.testing.assert_allclose(pose[:3, 3], [-0.91287065, -0.34388667, 0.75986093])
+
+
+def _expected_registration_cells(size, K_depth, K_color):
+    """Colour pixels receiving at least one depth pixel centre, by an explicit loop."""
+    width, height = size
+    ratio_x, ratio_y = K_color[0, 0] / K_depth[0, 0], K_color[1, 1] / K_depth[1, 1]
+    cols = {
+        int(np.floor(K_color[0, 2] + ratio_x * (x + 0.5 - K_depth[0, 2]))) for x in range(width)
+    }
+    rows = {
+        int(np.floor(K_color[1, 2] + ratio_y * (y + 0.5 - K_depth[1, 2]))) for y in range(height)
+    }
+    mask = np.zeros((height, width), bool)
+    mask[np.ix_(sorted(rows), sorted(cols))] = True
+    return mask
+
+
+def test_registration_of_fronto_parallel_plane_at_known_depth():
+    size = (64, 48)
+    K_depth, K_color = camera_intrinsics(size, 585.0), camera_intrinsics(size, 525.0)
+    depth = np.full((48, 64), 2.0, np.float32)
+    registered = register_depth(depth, K_depth, K_color, size)
+    expected = _expected_registration_cells(size, K_depth, K_color)
+    np.testing.assert_array_equal(registered > 0, expected)
+    np.testing.assert_array_equal(registered[expected], 2.0)
+    # the 585-focal depth image covers a smaller field of view: a border stays empty
+    assert not expected[:, 0].any() and not expected[0].any() and expected[24, 32]
+
+
+def test_registration_of_tilted_plane_matches_colour_rays_and_fails_unregistered():
+    size = (64, 48)
+    K_depth, K_color = camera_intrinsics(size, 585.0), camera_intrinsics(size, 525.0)
+    normal, offset = np.array([0.5, 0.3, 1.0]), 2.0  # plane n . X = offset in the camera
+
+    def plane_depth(K):
+        ys, xs = np.mgrid[0:48, 0:64] + 0.5
+        rays = np.stack([(xs - K[0, 2]) / K[0, 0], (ys - K[1, 2]) / K[1, 1], np.ones_like(xs)], -1)
+        return (offset / (rays @ normal)).astype(np.float32)
+
+    raw, truth = plane_depth(K_depth), plane_depth(K_color)
+    registered = register_depth(raw, K_depth, K_color, size)
+    valid = registered > 0
+    assert valid.mean() > 0.7
+    # the winning sample lies inside the colour pixel: within half a pixel of its centre
+    gy, gx = np.gradient(truth)
+    bound = 0.55 * (np.abs(gx) + np.abs(gy)) + 1e-5
+    assert np.all((np.abs(registered - truth) <= bound)[valid])
+    # skipping registration would be caught
+    assert np.mean((np.abs(raw - truth) > bound)[valid]) > 0.5
+
+
+def test_registration_keeps_the_nearest_depth():
+    size = (64, 48)
+    K_depth, K_color = camera_intrinsics(size, 585.0), camera_intrinsics(size, 525.0)
+    depth = np.where(np.arange(64) % 2 == 0, 1.0, 3.0).astype(np.float32)[None].repeat(48, 0)
+    registered = register_depth(depth, K_depth, K_color, size)
+    expected = np.zeros((48, 64))
+    for y in range(48):
+        for x in range(64):
+            u = int(np.floor(K_color[0, 2] + 525 / 585 * (x + 0.5 - K_depth[0, 2])))
+            v = int(np.floor(K_color[1, 2] + 525 / 585 * (y + 0.5 - K_depth[1, 2])))
+            if 0 <= u < 64 and 0 <= v < 48:
+                current = expected[v, u]
+                expected[v, u] = depth[y, x] if current == 0 else min(current, depth[y, x])
+    np.testing.assert_array_equal(registered, expected)
+    assert (registered == 3.0).any() and (registered == 1.0).any()
+
+
+def test_depth_zero_and_65535_are_invalid(tmp_path):
+    path = tmp_path / "d.png"
+    cv2.imwrite(str(path), np.array([[0, 65535, 1500, 65534]], np.uint16))
+    np.testing.assert_allclose(read_depth_mm(path), [[0.0, 0.0, 1.5, 65.534]], rtol=1e-6)
+
+
+def test_jpeg_colour_and_depth_dir(tmp_path):
+    write_seven_scenes(tmp_path / "room", color_ext="jpg", frames=1, depth_m=1.5)
+    depth_dir = tmp_path / "rendered"
+    depth_dir.mkdir()
+    for sequence in (1, 2, 3):
+        rendered = np.full((24, 32), 2500, np.uint16)
+        cv2.imwrite(str(depth_dir / f"seq-{sequence:02d}-frame-000000.depth.png"), rendered)
+    plain = open_scene("room", tmp_path).split("train")[0]
+    assert 0.6 < (plain.depth > 0).mean() < 0.95  # re-registered: empty border
+    rendered = open_scene("room", tmp_path, depth_dir=depth_dir).split("train")[0]
+    np.testing.assert_array_equal(rendered.depth, 2.5)  # read as is, no registration
+
+
+@pytest.mark.parametrize(
+    "damage, problem",
+    [
+        ("truncate_png", "truncated PNG"),
+        ("wrong_size", "wrong size"),
+        ("garbage_png", "not a readable image"),
+    ],
+)
+def test_bad_image_files_name_the_file_and_problem(tmp_path, damage, problem):
+    write_seven_scenes(tmp_path / "room")
+    path = tmp_path / "room/seq-02/frame-000001.color.png"
+    if damage == "truncate_png":
+        path.write_bytes(path.read_bytes()[:-30])
+    elif damage == "wrong_size":
+        cv2.imwrite(str(path), np.zeros((24, 30, 3), np.uint8))
+    else:
+        path.write_bytes(b"\x00not a png at all")
+    train = open_scene("room", tmp_path).split("train")
+    with pytest.raises(DataError) as info:
+        train[3]
+    assert str(path) in str(info.value) and problem in str(info.value)
+
+
+@pytest.mark.parametrize(
+    "content, problem",
+    [
+        (None, "pose file is missing"),
+        ("1 0 0 0\n0 1 0 0\n0 0 1 nan\n0 0 0 1\n", "non-finite"),
+        ("2 0 0 0\n0 2 0 0\n0 0 2 0\n0 0 0 1\n", "not rigid"),
+        ("-1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n", "not rigid"),
+        ("1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 1 1\n", "last row"),
+        ("1 0 0 0\n0 1 0 0\n0 0 1 0\n", "16 numbers"),
+    ],
+)
+def test_bad_pose_fails_or_is_skipped(tmp_path, caplog, content, problem):
+    write_seven_scenes(tmp_path / "room")
+    path = tmp_path / "room/seq-01/frame-000001.pose.txt"
+    if content is None:
+        path.unlink()
+    else:
+        path.write_text(content)
+    with pytest.raises(DataError) as info:
+        open_scene("room", tmp_path)
+    assert str(path) in str(info.value) and problem in str(info.value)
+    with caplog.at_level(logging.WARNING, logger="sgl_jax.data"):
+        scene = open_scene("room", tmp_path, skip_bad_frames=True)
+    assert "seq-01/frame-000001" not in scene.split("train").names
+    assert len(scene.split("train")) == 3
+    assert scene.bad_frames == [(str(path), info.value.problem)]
+    assert str(path) in caplog.text
+
+
+def test_malformed_split_line_names_file_and_line(tmp_path):
+    write_seven_scenes(tmp_path / "room")
+    (tmp_path / "room/TrainSplit.txt").write_text("sequence1\nseqeunce2\n")
+    with pytest.raises(DataError, match=r"TrainSplit.txt: line 2: expected 'sequenceN'"):
+        open_scene("room", tmp_path)
+    scene = open_scene("room", tmp_path, skip_bad_frames=True)
+    assert len(scene.split("train")) == 2
+
+
+def test_discovery_via_dataset_folder_env_and_missing_message(tmp_path, monkeypatch):
+    write_seven_scenes(tmp_path / "7scenes" / "chess", frames=1)
+    assert find_scene("chess", tmp_path) == tmp_path / "7scenes" / "chess"
+    monkeypatch.setenv("SGL_DATA", str(tmp_path))
+    assert open_scene("chess").root == tmp_path / "7scenes" / "chess"
+    with pytest.raises(FileNotFoundError) as info:
+        open_scene("fire")
+    message = str(info.value)
+    assert str(tmp_path / "fire") in message and "7-scenes" in message.lower()
+
+
+def test_real_samples_load(shared_7scenes):
+    for name, counts in (("stairs-sample", (6, 6)), ("redkitchen-sample", (50, 50))):
+        scene = open_scene(name, shared_7scenes)
+        train, test = scene.split("train"), scene.split("test")
+        assert (len(train), len(test)) == counts
+        frame = train[0]
+        assert frame.image.shape == (480, 640, 3)
+        np.testing.assert_allclose(frame.K, [[525, 0, 320], [0, 525, 240], [0, 0, 1]])
+        valid = frame.depth > 0
+        assert 0.5 < valid.mean() < 0.9 and 0.3 < np.median(frame.depth[valid]) < 5.0
+    assert open_scene("stairs-sample", shared_7scenes).split("train").names[0].startswith("seq-02")
+
+
+def test_real_sample_depth_agrees_across_views_only_when_registered(shared_7scenes):
+    registered = open_scene("redkitchen-sample", shared_7scenes).split("train")
+    raw = open_scene(
+        "redkitchen-sample", shared_7scenes, depth_dir=Path(shared_7scenes) / "redkitchen-sample"
+    ).split("train")
+    good = np.median(cross_view_distances(registered[0], registered[10]))
+    bad = np.median(cross_view_distances(raw[0], raw[10]))
+    assert good < 0.02 and bad > 1.5 * good
+
+
+def test_check_scene_on_real_stairs(shared_7scenes):
+    report = check_scene("stairs-sample", shared_7scenes, progress=False)
+    assert report["layout"] == "7scenes" and report["image_size"] == [640, 480]
+    assert (report["train_frames"], report["test_frames"]) == (6, 6)
+    assert report["bad_frames"] == [] and report["cross_view_depth_error_cm"] < 2.0
+    assert 0.5 < report["valid_depth_fraction"] < 0.9
+    lo, hi = np.array(report["scene_bounds"]["min"]), np.array(report["scene_bounds"]["max"])
+    assert np.all(hi - lo > 0.5) and np.all(hi - lo < 20)
