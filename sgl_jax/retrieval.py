@@ -11,12 +11,14 @@ any callable with the same signature replaces the default (see ``docs/design/bun
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from collections.abc import Sequence
 from typing import Any, Protocol
 
 import chex
 import jax
+import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
@@ -24,7 +26,7 @@ from sgl_jax import geometry
 from sgl_jax.config import BundleConfig
 
 # Upper bound on the [chunk, N, G, 3] float32 array of one step of the overlap computation.
-_MAX_CHUNK_ELEMENTS = 1 << 22
+_MAX_CHUNK_ELEMENTS = 1 << 23
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,10 +75,10 @@ def _cell_centres(image_hw: Sequence[int], grid_hw: tuple[int, int]) -> np.ndarr
     return np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
 
 
-def _cell_of(x, y, height, width, grid_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+def _cell_of(x, y, height, width, grid_hw: tuple[int, int]) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Grid cell (row, col) of continuous coordinates (broadcasting; clipped to the grid)."""
-    row = np.clip(np.floor(y * grid_hw[0] / height), 0, grid_hw[0] - 1).astype(np.int64)
-    col = np.clip(np.floor(x * grid_hw[1] / width), 0, grid_hw[1] - 1).astype(np.int64)
+    row = jnp.clip(jnp.floor(y * grid_hw[0] / height), 0, grid_hw[0] - 1).astype(jnp.int32)
+    col = jnp.clip(jnp.floor(x * grid_hw[1] / width), 0, grid_hw[1] - 1).astype(jnp.int32)
     return row, col
 
 
@@ -85,7 +87,7 @@ def _cell_medians(
 ) -> np.ndarray:
     """Median ``[gy, gx]`` of ``values [M]`` per grid cell of ``pixels [M, 2]``; 0 if empty."""
     row, col = _cell_of(pixels[:, 0], pixels[:, 1], image_hw[0], image_hw[1], grid_hw)
-    cell = row * grid_hw[1] + col
+    cell = np.asarray(row, np.int64) * grid_hw[1] + np.asarray(col)
     order = np.lexsort((values, cell))
     cell, values = cell[order], values[order]
     out = np.zeros(grid_hw[0] * grid_hw[1], np.float32)
@@ -175,16 +177,45 @@ def view_geometry(frames: Any, config: BundleConfig) -> ViewGeometry:
     return ViewGeometry(tuple(names), cam_to_world, K, image_hw, depth_grid, median_depth)
 
 
+@functools.partial(jax.jit, static_argnames="grid_hw")
+def _overlap_rows(
+    world: jnp.ndarray,
+    R: jnp.ndarray,
+    t: jnp.ndarray,
+    K: jnp.ndarray,
+    image_hw: jnp.ndarray,
+    depth_grid: jnp.ndarray,
+    tolerance: jnp.ndarray,
+    grid_hw: tuple[int, int],
+) -> jnp.ndarray:
+    """Directed overlap ``[c, N]`` of c images' world samples ``[c, G, 3]`` with all N views."""
+    # One 3x4 camera matrix K [R | t] per view: a single einsum projects all c x N x G samples
+    # (much faster under XLA than vmapping geometry.transform/project over views).
+    P = jnp.einsum("nij,njk->nik", K, jnp.concatenate([R, t[:, :, None]], axis=2))
+    uvw = jnp.einsum("nij,cgj->cngi", P[:, :, :3], world) + P[None, :, None, :, 3]
+    z = uvw[..., 2]
+    safe = jnp.where(z > 0, z, 1.0)
+    x, y = uvw[..., 0] / safe, uvw[..., 1] / safe
+    height, width = image_hw[None, :, None, 0], image_hw[None, :, None, 1]
+    seen = (z > 0) & (x >= 0) & (y >= 0) & (x < width) & (y < height)
+    row, col = _cell_of(x, y, height, width, grid_hw)
+    cells = depth_grid.reshape(1, len(K), -1)
+    depth_b = jnp.take_along_axis(cells, row * grid_hw[1] + col, axis=2)
+    consistent = (depth_b <= 0) | (jnp.abs(z - depth_b) <= tolerance * depth_b)
+    return jnp.mean(seen & consistent, axis=-1)
+
+
 def directed_overlap(views: ViewGeometry, config: BundleConfig) -> np.ndarray:
     """``[N, N]`` float32: fraction of image a's grid samples that image b sees (row a, col b).
 
     A sample is image a's cell centre at the cell's depth (a's median depth where the cell has
     none). It counts for b when it projects inside b's image, in front of b, and, where b's
     depth grid knows the depth at that spot, within ``depth_tolerance`` (relative) of it.
+    Computed in float32 by a jitted kernel over fixed-size chunks of rows (progress bar).
     """
     n = len(views.names)
-    gy, gx = views.depth_grid.shape[1:]
-    samples = np.stack([_cell_centres(hw, (gy, gx)) for hw in views.image_hw])
+    grid_hw = views.depth_grid.shape[1:]
+    samples = np.stack([_cell_centres(hw, grid_hw) for hw in views.image_hw])
     depth = views.depth_grid.reshape(n, -1)
     depth = np.where(depth > 0, depth, views.median_depth[:, None])
     cam = jax.vmap(geometry.backproject)(views.K, samples, depth)
@@ -192,23 +223,16 @@ def directed_overlap(views: ViewGeometry, config: BundleConfig) -> np.ndarray:
         views.cam_to_world[:, :3, :3], views.cam_to_world[:, :3, 3], cam
     )
     R, t = jax.vmap(geometry.world_to_cam_from_matrix)(views.cam_to_world)
-    to_all_cameras = jax.vmap(geometry.transform, in_axes=(0, 0, None), out_axes=1)
-    project_all = jax.vmap(geometry.project, in_axes=(0, 1), out_axes=1)
-    height, width = views.image_hw[None, :, None, 0], views.image_hw[None, :, None, 1]
-    b = np.arange(n)[None, :, None]
-    chunk = max(1, _MAX_CHUNK_ELEMENTS // (n * samples.shape[1] * 3))
-    out = np.zeros((n, n), np.float32)
-    for start in tqdm(range(0, n, chunk), desc="bundles: co-visibility", leave=False):
-        pts = to_all_cameras(R, t, world[start : start + chunk])  # [chunk, N(b), G, 3]
-        uv = np.asarray(project_all(views.K, pts))
-        z = np.asarray(pts[..., 2])
-        x, y = uv[..., 0], uv[..., 1]
-        seen = (z > 0) & (x >= 0) & (y >= 0) & (x < width) & (y < height)
-        row, col = _cell_of(x, y, height, width, (gy, gx))
-        depth_b = views.depth_grid[b, row, col]
-        consistent = (depth_b <= 0) | (np.abs(z - depth_b) <= config.depth_tolerance * depth_b)
-        out[start : start + chunk] = np.mean(seen & consistent, axis=-1)
-    return out
+    chunk = max(1, min(n, _MAX_CHUNK_ELEMENTS // (n * samples.shape[1] * 3)))
+    # Padding the last chunk keeps one compiled shape.
+    world = jnp.pad(world, ((0, -n % chunk), (0, 0), (0, 0)))
+    args = (R, t, views.K, views.image_hw.astype(np.float32), views.depth_grid)
+    tolerance = jnp.float32(config.depth_tolerance)
+    rows = [
+        np.asarray(_overlap_rows(world[start : start + chunk], *args, tolerance, grid_hw))
+        for start in tqdm(range(0, n, chunk), desc="bundles: co-visibility", leave=False)
+    ]
+    return np.concatenate(rows)[:n]
 
 
 def top_k_neighbours(scores: np.ndarray, k: int, min_score: float) -> np.ndarray:
