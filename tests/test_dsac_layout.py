@@ -209,3 +209,48 @@ def test_scenes_in_each_layout_pass_check_data(tmp_path):
             if original["cross_view_depth_error_cm"] is not None:
                 error = report["cross_view_depth_error_cm"]
                 assert abs(error - original["cross_view_depth_error_cm"]) < 0.1
+
+
+def test_augmented_general_K_targets_land_on_the_source_surface(tmp_path):
+    """Training examples of a frame with fx != fy and an off-centre principal point, under
+    random scale and rotation. Each target, projected into the *source* camera at u, must
+    (a) lie on the source's surface (a slanted plane, analytic depth at u) and (b) sit where
+    the output pixel's colour came from: the source image is a linear ramp f(u) = (4x, 5y),
+    so the output pixel must hold f(u) (bilinear is exact on ramps; a half-pixel slip in K
+    or the image warp shows as 2 grey levels)."""
+    from sgl_jax.config import DataConfig
+    from sgl_jax.data.pipeline import frame_example
+
+    height, width = 48, 64
+    K = geometry.intrinsics(70.0, 52.0, 38.5, 17.25)
+    pose = random_pose(np.random.default_rng(6))
+    centres = np.asarray(geometry.pixel_centers(height, width), np.float64)
+    normal = np.array([0.2, -0.3, 1.0])
+
+    def plane_depth(pixels):  # z of the plane normal . x = 2 (source camera) through pixels
+        rays = np.concatenate([pixels, np.ones_like(pixels[..., :1])], -1) @ np.linalg.inv(K).T
+        return 2.0 / (rays @ normal)
+
+    ramp = np.stack([4.0 * centres[..., 0], 5.0 * centres[..., 1], np.zeros((height, width))], -1)
+    image = np.round(ramp).astype(np.uint8)
+    depth = plane_depth(centres).astype(np.float32)
+    dsac_layout.write_frame(tmp_path, "train", "f", pose, K, image=image, depth_m=depth)
+    frame = dsac_layout.open_dsac_layout(tmp_path, Problems(skip=False))["train"][0]
+    no_jitter = dict(aug_brightness=0.0, aug_contrast=0.0, aug_saturation=0.0)
+    config = DataConfig(image_height=40, image_width=56, **no_jitter)
+    grid = np.asarray(geometry.patch_pixel_centers(40 // 8, 56 // 8), np.float64)
+    for seed in range(3):
+        example = frame_example(frame, config, np.random.default_rng(seed))
+        assert example["K"][0, 0] / example["K"][1, 1] == pytest.approx(70.0 / 52.0, rel=1e-5)
+        valid = example["valid"]
+        coords = example["coords"][valid].astype(np.float64)
+        cam = (coords - pose[:3, 3]) @ pose[:3, :3]
+        u = cam[:, :2] / cam[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
+        inner = np.all((u > 1.5) & (u < [width - 1.5, height - 1.5]), axis=1)
+        assert inner.sum() > 500
+        # (a) nearest depth sampling: off the plane by at most the depth change over ~0.7 px
+        np.testing.assert_allclose(cam[inner, 2], plane_depth(u[inner]), rtol=0.02)
+        # (b) colour at the output pixel = the ramp at the target's source location
+        out_cols, out_rows = np.floor(grid[valid][inner]).astype(int).T
+        colours = example["image"][out_rows, out_cols, :2].astype(np.float64)
+        np.testing.assert_allclose(colours, u[inner] * [4.0, 5.0], atol=1.2)
