@@ -184,18 +184,22 @@ def confidence_loss(
     return _confidence_terms(conf, errors, config)
 
 
-def batch_coordinate_loss(coords, coords_gt, valid, config: LossConfig = DEFAULT_CONFIG) -> Array:
+def batch_coordinate_loss(
+    coords: Array, coords_gt: Array, valid: Array, config: LossConfig = DEFAULT_CONFIG
+) -> Array:
     """:func:`coordinate_loss` on a batch ([B, ...] inputs), mean over images."""
     return jnp.mean(jax.vmap(lambda *a: coordinate_loss(*a, config))(coords, coords_gt, valid))
 
 
-def batch_reprojection_loss(coords, K, cam_to_world, config: LossConfig = DEFAULT_CONFIG) -> Array:
+def batch_reprojection_loss(
+    coords: Array, K: Array, cam_to_world: Array, config: LossConfig = DEFAULT_CONFIG
+) -> Array:
     """:func:`reprojection_loss` on a batch ([B, ...] inputs), mean over images."""
     return jnp.mean(jax.vmap(lambda *a: reprojection_loss(*a, config))(coords, K, cam_to_world))
 
 
 def batch_confidence_loss(
-    coords, conf, K, cam_to_world, config: LossConfig = DEFAULT_CONFIG
+    coords: Array, conf: Array, K: Array, cam_to_world: Array, config: LossConfig = DEFAULT_CONFIG
 ) -> Array:
     """:func:`confidence_loss` on a batch ([B, ...] inputs), mean over images."""
     fn = jax.vmap(lambda *a: confidence_loss(*a, config))
@@ -408,7 +412,9 @@ def _combine_ba(terms: dict[str, Array], config: LossConfig) -> Array:
     return terms["own"] + terms["cross"] + config.ba_consistency_weight * terms["consistency"]
 
 
-def total_loss(l_angle: Array, l_trans: Array, l_ba: Array, config: LossConfig = DEFAULT_CONFIG):
+def total_loss(
+    l_angle: Array, l_trans: Array, l_ba: Array, config: LossConfig = DEFAULT_CONFIG
+) -> Array:
     """L_all = L_angle + beta * L_trans + gamma * L_BA (the paper's weights in config)."""
     return l_angle + config.beta * l_trans + config.gamma * l_ba
 
