@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from sgl_jax.data import pgt
+from sgl_jax.data import dsac_layout, pgt
 from sgl_jax.data.records import DataError, Problems, Scene
 from sgl_jax.data.seven_scenes import open_seven_scenes
 
@@ -145,3 +145,22 @@ def test_poses_argument():
     for bad in (["--poses", "pgt"], ["--poses", "dslam"], ["--poses", "gt", "a.txt"]):
         with pytest.raises(SystemExit):
             parser.parse_args(bad)
+
+
+def test_pgt_matches_dsac_layout_names(tmp_path):
+    """DSAC*/ACE scenes name frames "seq-01-frame-000000"; the pGT's 7-Scenes paths match."""
+    rng = np.random.default_rng(4)
+    image = np.zeros((HEIGHT, WIDTH, 3), np.uint8)
+    K = np.array([[500.0, 0, 16.5], [0, 510.0, 11.0], [0, 0, 1]])
+    lines = []
+    for i in range(3):
+        name = f"seq-03-frame-{i:06d}"
+        dsac_layout.write_frame(tmp_path, "test", name, np.eye(4), K, image=image)
+        lines.append(pgt_line(f"seq-03/frame-{i:06d}.color.png", random_cam_to_world(rng), 530.0))
+    (tmp_path / "pgt.txt").write_text("\n".join(lines) + "\n")
+    splits = dsac_layout.open_dsac_layout(tmp_path, Problems(skip=False))
+    scene = Scene(name="d", root=tmp_path, layout="dsac", splits=splits, bad_frames=[])
+    out = pgt.apply_pgt(scene, [tmp_path / "pgt.txt"]).split("test")
+    poses = pgt.read_pose_list([tmp_path / "pgt.txt"])
+    np.testing.assert_array_equal(out.cam_to_world, poses.cam_to_world)
+    np.testing.assert_array_equal(out.K(2), [[530.0, 0, 16.5], [0, 530.0, 11.0], [0, 0, 1]])
