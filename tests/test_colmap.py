@@ -12,7 +12,7 @@ import pytest
 
 from sgl_jax import geometry
 from sgl_jax.data import colmap, dsac_layout
-from sgl_jax.data.records import Problems
+from sgl_jax.data.records import DataError, Problems
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -315,3 +315,19 @@ def test_import_colmap_writes_a_dsac_layout_scene(tmp_path):
             # Pinhole cameras are copied unchanged, distorted ones re-rendered.
             pinhole = model.cameras[image.camera_id].model.endswith("PINHOLE")
             assert (written == source) == pinhole
+
+
+def test_missing_images_and_mixed_sizes(tmp_path):
+    write_project(tmp_path, "txt")
+    (tmp_path / "images" / image_file_name(3)).unlink()
+    with pytest.raises(DataError, match="img_003.png: image of the COLMAP model is missing"):
+        colmap.open_colmap_scene(tmp_path, Problems(skip=False), test_every=2)
+    problems = Problems(skip=True)
+    splits = colmap.open_colmap_scene(tmp_path, problems, test_every=2)
+    assert len(splits["train"]) + len(splits["test"]) == 4 and len(problems.found) == 1
+    text = (tmp_path / "sparse/0/cameras.txt").read_text()
+    (tmp_path / "sparse/0/cameras.txt").write_text(
+        text.replace("4 SIMPLE_PINHOLE 64 48", "4 SIMPLE_PINHOLE 80 60")
+    )
+    with pytest.raises(DataError, match="share one size.*64x48.*80x60"):
+        colmap.open_colmap_scene(tmp_path, Problems(skip=True), test_every=2)
