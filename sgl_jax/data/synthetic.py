@@ -45,7 +45,7 @@ class SyntheticSceneConfig:
     depth_hole_fraction: float = 0.02  # random 8x8 px blobs of invalid raw depth
     grazing_cos: float = 0.15  # raw depth is 0 where |cos(incidence)| is below this
     max_depth_m: float = 4.0  # raw depth is 0 beyond the sensor's range
-    motion_blur: float = 0.25  # blur length as a fraction of the image motion between frames
+    exposure_path: float = 0.001  # shutter time as a fraction of a sequence (motion blur)
     exposure_variation: float = 0.2  # relative amplitude of the per-frame exposure drift
     jitter_m: float = 0.02  # amplitude of the hand-held position wobble
 
@@ -379,19 +379,24 @@ def _pose(path: _Path, room_size: np.ndarray, s: float) -> np.ndarray:
     return pose
 
 
-def trajectories(config: SyntheticSceneConfig, seed: int) -> dict[str, list[np.ndarray]]:
-    """Camera-to-world poses per split: {"train": [[N, 4, 4], ...], "test": [...]}."""
-    result = {}
+def _paths(config: SyntheticSceneConfig, seed: int) -> list[tuple[str, int, _Path]]:
+    """(split, frames per sequence, path) of every sequence, train first."""
+    paths = []
     for which, count, frames in (
         ("train", config.train_sequences, config.train_frames),
         ("test", config.test_sequences, config.test_frames),
     ):
-        sequences = []
         for index in range(count):
             rng = np.random.default_rng([seed, 1, int(which == "test"), index])
-            path = _make_path(rng, which == "test", index, config.jitter_m)
-            sequences.append(np.stack([_pose(path, config.room_size, s) for s in _times(frames)]))
-        result[which] = sequences
+            paths.append((which, frames, _make_path(rng, which == "test", index, config.jitter_m)))
+    return paths
+
+
+def trajectories(config: SyntheticSceneConfig, seed: int) -> dict[str, list[np.ndarray]]:
+    """Camera-to-world poses per split: {"train": [[N, 4, 4], ...], "test": [...]}."""
+    result: dict[str, list[np.ndarray]] = {"train": [], "test": []}
+    for which, frames, path in _paths(config, seed):
+        result[which].append(np.stack([_pose(path, config.room_size, s) for s in _times(frames)]))
     return result
 
 
@@ -399,17 +404,17 @@ def _times(frames: int) -> np.ndarray:
     return np.arange(frames) / frames
 
 
-def _motion_blur(image: np.ndarray, motion: np.ndarray, fraction: float) -> np.ndarray:
-    """Blurs [H, W, 3] float32 along the image-space motion [2] (px) between frames.
+def _motion_blur(image: np.ndarray, streak: np.ndarray) -> np.ndarray:
+    """Blurs [H, W, 3] float32 along the image-space streak [2] (px) of the exposure.
 
-    The average of copies shifted along the motion (one per pixel of blur length) costs a few
+    The average of copies shifted along the streak (one per pixel of its length) costs a few
     array adds, where a line kernel in filter2D costs length^2 taps per pixel.
     """
-    length = float(np.linalg.norm(motion)) * fraction
+    length = float(np.linalg.norm(streak))
     if length < 1.0:
         return image
-    taps = np.linspace(-0.5, 0.5, int(np.ceil(length)) + 1)[:, None] * length * motion
-    taps = np.round(taps / np.linalg.norm(motion)).astype(int)
+    taps = np.round(np.linspace(-0.5, 0.5, int(np.ceil(length)) + 1)[:, None] * streak)
+    taps = taps.astype(int)
     pad = int(np.abs(taps).max())
     padded = cv2.copyMakeBorder(image, pad, pad, pad, pad, cv2.BORDER_REPLICATE)
     height, width = image.shape[:2]
@@ -423,7 +428,7 @@ def render_frame(
     room: Room,
     config: SyntheticSceneConfig,
     pose: np.ndarray,
-    previous_pose: np.ndarray,
+    shutter_pose: np.ndarray,
     lights: np.ndarray,
     exposure: float,
     rng: np.random.Generator,
@@ -436,10 +441,10 @@ def render_frame(
     points = origin.astype(np.float32)[:, None, None] + t * rays
     color = _sample_texture(room, points, face) * _shade(room, points, face, lights)
     color *= np.float32(255.0 * exposure)
-    previous = previous_pose[:3, :3].T @ (points[:, height // 2, width // 2] - previous_pose[:3, 3])
+    previous = shutter_pose[:3, :3].T @ (points[:, height // 2, width // 2] - shutter_pose[:3, 3])
     previous_pixel = (K_color @ (previous / previous[2]))[:2]
     current_pixel = np.array([width / 2, height / 2])
-    color = _motion_blur(color, current_pixel - previous_pixel, config.motion_blur)
+    color = _motion_blur(color, current_pixel - previous_pixel)
     noise = rng.standard_normal(size=color.shape, dtype=np.float32)
     color = np.clip(np.round(color + np.float32(config.color_noise_std) * noise), 0, 255)
     color = color.astype(np.uint8)
@@ -477,32 +482,28 @@ def format_pose(pose: np.ndarray) -> str:
 def _frame_jobs(config: SyntheticSceneConfig, seed: int) -> list[dict]:
     """One dict per frame: where it goes and everything its rendering depends on."""
     jobs = []
-    sequence = 0
-    poses = trajectories(config, seed)
-    for which in ("train", "test"):
-        for index, seq_poses in enumerate(poses[which]):
-            sequence += 1
-            rng = np.random.default_rng([seed, 3, sequence])
-            lights = rng.uniform(0.35, 0.65, size=len(_LIGHTS))
-            if which == "test" and index == 0:
-                lights[1] *= 0.4  # the test sequence is shot with one lamp dimmed
-            exposure_phase, exposure_freq = rng.uniform(0, 2 * np.pi), rng.uniform(1, 2)
-            frames = len(seq_poses)
-            for frame, s in enumerate(_times(frames)):
-                exposure = 1.0 + config.exposure_variation * np.sin(
-                    2 * np.pi * exposure_freq * s + exposure_phase
+    for sequence, (which, frames, path) in enumerate(_paths(config, seed), start=1):
+        rng = np.random.default_rng([seed, 3, sequence])
+        lights = rng.uniform(0.35, 0.65, size=len(_LIGHTS))
+        if which == "test":
+            lights[1] *= 0.4  # test sequences are shot with one lamp dimmed
+        exposure_phase, exposure_freq = rng.uniform(0, 2 * np.pi), rng.uniform(1, 2)
+        for frame, s in enumerate(_times(frames)):
+            exposure = 1.0 + config.exposure_variation * np.sin(
+                2 * np.pi * exposure_freq * s + exposure_phase
+            )
+            jobs.append(
+                dict(
+                    split=which,
+                    sequence=sequence,
+                    frame=frame,
+                    pose=_pose(path, config.room_size, s),
+                    # where the camera was when the shutter opened: the motion-blur streak
+                    shutter_pose=_pose(path, config.room_size, s - config.exposure_path),
+                    lights=lights,
+                    exposure=exposure,
                 )
-                jobs.append(
-                    dict(
-                        split=which,
-                        sequence=sequence,
-                        frame=frame,
-                        pose=seq_poses[frame],
-                        previous_pose=seq_poses[max(frame - 1, 0)] if frame else seq_poses[0],
-                        lights=lights,
-                        exposure=exposure,
-                    )
-                )
+            )
     return jobs
 
 
@@ -534,7 +535,7 @@ def make_scene(
     def write(job: dict) -> None:
         rng = np.random.default_rng([seed, 4, job["sequence"], job["frame"]])
         color, depth = render_frame(
-            room, config, job["pose"], job["previous_pose"], job["lights"], job["exposure"], rng
+            room, config, job["pose"], job["shutter_pose"], job["lights"], job["exposure"], rng
         )
         stem = out / f"seq-{job['sequence']:02d}" / f"frame-{job['frame']:06d}"
         if not cv2.imwrite(f"{stem}.color.png", cv2.cvtColor(color, cv2.COLOR_RGB2BGR)):

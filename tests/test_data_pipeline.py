@@ -1,0 +1,89 @@
+"""Batch pipeline: the contract's keys/shapes, (seed, step) purity, resume, bad frames."""
+
+import numpy as np
+import pytest
+from test_data_fixtures import write_seven_scenes
+
+from sgl_jax.config import DataConfig
+from sgl_jax.data import BatchIterator, DataError, batch_indices, make_batch, open_scene
+
+CONFIG = DataConfig(image_height=24, image_width=32, prefetch=2, loader_threads=2)
+
+
+@pytest.fixture
+def frames(tmp_path):
+    write_seven_scenes(tmp_path / "room", size=(32, 24), train=(1, 2, 3), test=(4,), frames=3)
+    return open_scene("room", tmp_path).split("train")
+
+
+def _assert_same(a, b):
+    assert a.keys() == b.keys()
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+
+
+def test_batch_has_contract_keys_shapes_and_dtypes(frames):
+    batch = make_batch(frames, CONFIG, batch_size=3, seed=0, step=0)
+    expected = {
+        "image": ((3, 24, 32, 3), np.uint8),
+        "K": ((3, 3, 3), np.float32),
+        "cam_to_world": ((3, 4, 4), np.float32),
+        "coords": ((3, 3, 4, 64, 3), np.float32),
+        "valid": ((3, 3, 4, 64), np.bool_),
+        "has_depth": ((3,), np.bool_),
+        "index": ((3,), np.int32),
+    }
+    assert {k: (v.shape, v.dtype) for k, v in batch.items()} == expected
+    assert batch["has_depth"].all() and batch["valid"].any()
+
+
+def test_indices_are_a_permutation_per_epoch_and_pure():
+    seen = np.concatenate([batch_indices(10, 5, seed=3, step=s) for s in range(2)])
+    np.testing.assert_array_equal(np.sort(seen), np.arange(10))
+    np.testing.assert_array_equal(batch_indices(10, 4, 3, 7), batch_indices(10, 4, 3, 7))
+    assert not np.array_equal(
+        np.concatenate([batch_indices(10, 5, 3, s) for s in range(2)]),
+        np.concatenate([batch_indices(10, 5, 4, s) for s in range(2)]),
+    )
+    # a batch straddling an epoch boundary: end of epoch 0, start of epoch 1
+    straddle = batch_indices(10, 4, seed=3, step=2)
+    np.testing.assert_array_equal(straddle[:2], batch_indices(10, 10, 3, 0)[8:])
+    np.testing.assert_array_equal(batch_indices(5, 3, 0, 1, shuffle=False), [3, 4, 0])
+
+
+def test_resumed_iterator_matches_unbroken_run(frames):
+    with BatchIterator(frames, CONFIG, batch_size=2, seed=7) as unbroken:
+        reference = [next(unbroken) for _ in range(5)]
+        assert unbroken.step == 5
+    with BatchIterator(frames, CONFIG, batch_size=2, seed=7, start_step=3) as resumed:
+        for step in (3, 4):
+            _assert_same(next(resumed), reference[step])
+    _assert_same(make_batch(frames, CONFIG, 2, 7, 4), reference[4])
+    other_seed = make_batch(frames, CONFIG, 2, 8, 4)
+    assert not np.array_equal(other_seed["image"], reference[4]["image"])
+
+
+def test_without_augmentation_batches_are_the_frames(frames):
+    batch = make_batch(frames, CONFIG, batch_size=2, seed=0, step=1, augment=False)
+    for slot, index in enumerate(batch["index"]):
+        frame = frames[int(index)]
+        np.testing.assert_array_equal(batch["image"][slot], frame.image)
+        np.testing.assert_allclose(batch["K"][slot], frame.K)
+        np.testing.assert_allclose(batch["cam_to_world"][slot], frame.cam_to_world, atol=1e-6)
+
+
+def test_bad_frame_raises_or_is_skipped(tmp_path):
+    write_seven_scenes(tmp_path / "room", size=(32, 24), train=(1,), test=(2,), frames=3)
+    path = tmp_path / "room/seq-01/frame-000001.color.png"
+    path.write_bytes(path.read_bytes()[:-20])
+    frames = open_scene("room", tmp_path).split("train")
+    config = DataConfig(image_height=24, image_width=32)
+    steps = [s for s in range(6) if 1 in batch_indices(3, 1, 0, s, shuffle=False)]
+    with pytest.raises(DataError, match="truncated PNG"):
+        make_batch(frames, config, 1, 0, steps[0], shuffle=False)
+    with BatchIterator(frames, config, 1, seed=0, start_step=steps[0], shuffle=False) as it:
+        with pytest.raises(DataError, match=str(path)):
+            next(it)
+    skip = DataConfig(image_height=24, image_width=32, skip_bad_frames=True)
+    batch = make_batch(frames, skip, 1, 0, steps[0], shuffle=False)
+    assert batch["index"].tolist() == [2]  # the next loadable frame, logged
