@@ -1,8 +1,9 @@
 """Bundles for the BA trainer: cached SIFT matches between co-visible training images and the
 fixed-shape match tables (tracks) that L_BA consumes.
 
-Owns: the per-scene match cache (:func:`build_bundle_table`: retrieval, OpenCV SIFT, Lowe
-ratio test, USAC fundamental-matrix verification, one ``.npz`` per scene and settings), the
+Owns: the per-scene match cache (:func:`build_bundle_table`: retrieval, OpenCV SIFT, mutual
+nearest neighbours with Lowe's ratio test, USAC_MAGSAC fundamental-matrix verification with a
+homography fallback for planar pairs, one ``.npz`` per scene and settings), the
 paper's one-match-per-8x8-patch downsampling and track building (:func:`bundle_tracks`,
 :func:`bundle_batch`, host NumPy), and the train-time pixel-wise adjustment
 (:func:`filter_tracks`, jit/vmap-able). Which images form a bundle is
@@ -124,12 +125,9 @@ def match_features(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Verified matches of two :func:`sift_features` results.
 
-    Mutual nearest neighbours passing Lowe's ratio test, then the inliers of a USAC_MAGSAC
-    fundamental matrix; when a USAC_MAGSAC homography explains at least
-    ``planar_inlier_ratio`` as many matches (a plane or a pure rotation, where F is degenerate
-    and accepts outliers along epipolar lines), the homography's inliers instead (COLMAP's
-    rule). Returns pixels in a [M, 2], pixels in b [M, 2] float32 and ratio [M] float32; empty
-    when fewer than ``config.min_matches`` survive.
+    Mutual nearest neighbours (L2) passing Lowe's ratio test, then :func:`verify_matches`.
+    Returns pixels in a [M, 2], pixels in b [M, 2] float32 and ratio [M] float32 (empty when
+    fewer than ``config.min_matches`` survive).
     """
     (pixels_a, desc_a), (pixels_b, desc_b) = features_a, features_b
     empty = (np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32), np.zeros(0, np.float32))
@@ -146,32 +144,70 @@ def match_features(
     keep = (ratio < config.ratio) & (backward[tb] == qa)
     if keep.sum() < max(config.min_matches, _MIN_FUNDAMENTAL_POINTS):
         return empty
-    pa, pb, ratio = pixels_a[qa[keep]], pixels_b[tb[keep]], ratio[keep]
+    return verify_matches(pixels_a[qa[keep]], pixels_b[tb[keep]], ratio[keep], config)
+
+
+def verify_matches(
+    pixels_a: np.ndarray, pixels_b: np.ndarray, ratio: np.ndarray, config: BundleConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Geometric verification of putative matches pixels_a [M, 2] <-> pixels_b [M, 2].
+
+    Identical matches (SIFT repeats a keypoint once per dominant orientation) are merged,
+    keeping the best ratio, since duplicates make USAC's minimal samples degenerate. Then the
+    inliers of a USAC_MAGSAC fundamental matrix, or of a USAC_MAGSAC homography where it
+    explains at least ``planar_inlier_ratio`` as many matches or F fails (planes and pure
+    rotations make F degenerate; COLMAP's rule). Returns the kept rows of the three inputs;
+    empty when fewer than ``config.min_matches`` survive.
+    """
+    empty = (np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32), np.zeros(0, np.float32))
+    rows = np.c_[pixels_a, pixels_b].astype(np.float32)
+    order = np.lexsort((ratio, *rows.T[::-1]))
+    first = np.ones(len(order), bool)
+    first[1:] = np.any(rows[order][1:] != rows[order][:-1], axis=1)
+    unique = np.sort(order[first])
+    pa, pb = rows[unique, :2], rows[unique, 2:]
+    ratio = np.asarray(ratio, np.float32)[unique]
+    if len(unique) < max(config.min_matches, _MIN_FUNDAMENTAL_POINTS):
+        return empty
     # Epipolar and transfer distances are unchanged by shifting both images' coordinates by
     # +0.5, so verifying in the +0.5 convention keeps exactly OpenCV-convention inliers.
     points = (pa.astype(np.float64), pb.astype(np.float64))
-    F, f_inliers = cv2.findFundamentalMat(
+    confidence, iterations = config.fundamental_confidence, config.fundamental_iterations
+    _, f_mask = _usac(
+        cv2.findFundamentalMat,
         *points,
         cv2.USAC_MAGSAC,
         config.fundamental_threshold_px,
-        config.fundamental_confidence,
-        config.fundamental_iterations,
+        confidence,
+        iterations,
     )
-    if F is None or f_inliers is None:
-        return empty
-    inliers = f_inliers.ravel().astype(bool)
-    H, h_inliers = cv2.findHomography(
+    _, h_mask = _usac(
+        cv2.findHomography,
         *points,
         cv2.USAC_MAGSAC,
         config.homography_threshold_px,
-        maxIters=config.fundamental_iterations,
-        confidence=config.fundamental_confidence,
+        maxIters=iterations,
+        confidence=confidence,
     )
-    if H is not None and h_inliers.sum() >= config.planar_inlier_ratio * inliers.sum():
-        inliers = h_inliers.ravel().astype(bool)
+    f_inliers = np.zeros(len(pa), bool) if f_mask is None else f_mask.ravel().astype(bool)
+    h_inliers = np.zeros(len(pa), bool) if h_mask is None else h_mask.ravel().astype(bool)
+    planar = h_inliers.sum() >= max(config.planar_inlier_ratio * f_inliers.sum(), 1)
+    inliers = h_inliers if planar else f_inliers
     if inliers.sum() < config.min_matches:
         return empty
     return pa[inliers], pb[inliers], ratio[inliers]
+
+
+def _usac(estimator: Any, *args: Any, **kwargs: Any) -> tuple[Any, Any]:
+    """``(model, inlier mask)`` of an OpenCV USAC estimator; ``(None, None)`` where it fails.
+
+    OpenCV's USAC raises ``cv2.error`` (``!model.empty()``) on some degenerate samples instead
+    of returning no model; for verification both mean "no geometry found".
+    """
+    try:
+        return estimator(*args, **kwargs)
+    except cv2.error:
+        return None, None
 
 
 def neighbour_pairs(neighbours: np.ndarray) -> np.ndarray:

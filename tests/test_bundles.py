@@ -200,6 +200,47 @@ def test_matches_agree_with_homography(frames):
     assert len(far[0]) == 0
 
 
+# Putative matches (x_a, y_a, x_b, y_b) of two synthetic-room frames seeing mostly one wall:
+# OpenCV 5.1's USAC_MAGSAC fundamental matrix raises cv2.error ("!model.empty()") on them.
+_PLANAR_MATCHES = np.array(
+    [
+        [13.49, 25.63, 75.46, 26.15],
+        [13.77, 76.54, 69.96, 73.0],
+        [25.49, 84.52, 78.85, 81.15],
+        [28.37, 13.91, 89.37, 15.1],
+        [31.69, 57.43, 87.53, 56.62],
+        [33.1, 81.57, 86.7, 80.26],
+        [34.01, 100.64, 89.6, 99.45],
+        [34.52, 74.95, 88.28, 73.83],
+        [42.72, 89.04, 97.2, 89.3],
+        [45.16, 54.56, 100.76, 55.19],
+        [61.81, 20.58, 122.83, 21.44],
+        [65.63, 54.84, 122.37, 57.72],
+        [67.55, 7.87, 131.04, 7.98],
+        [84.31, 40.25, 142.41, 33.58],
+        [138.56, 8.97, 30.74, 41.2],
+    ]
+)
+
+
+def test_verify_matches_degenerate_and_duplicates():
+    config = BundleConfig(min_matches=8)
+    pa, pb = _PLANAR_MATCHES[:, :2], _PLANAR_MATCHES[:, 2:]
+    # Duplicated rows (SIFT's repeated keypoints) are merged, keeping the better ratio.
+    ratio = np.linspace(0.1, 0.5, 15)
+    dup_a, dup_b = np.r_[pa, pa[:3]], np.r_[pb, pb[:3]]
+    out_a, out_b, out_ratio = bundles.verify_matches(
+        dup_a, dup_b, np.r_[ratio, ratio[:3] - 0.05], config
+    )
+    assert len(np.unique(np.c_[out_a, out_b], axis=0)) == len(out_a) >= 8
+    # The homography fallback keeps a consistent plane: a least-squares H fits all kept matches.
+    H, _ = cv2.findHomography(out_a.astype(np.float64), out_b.astype(np.float64), 0)
+    assert np.abs(_apply(H, out_a) - out_b).max() < config.homography_threshold_px
+    assert not np.any(np.all(out_a == pa[-1], axis=1))  # the outlier (last row) is gone
+    kept_dup = np.all(out_a[:, None] == pa[None, :3], axis=2)
+    np.testing.assert_allclose(out_ratio[kept_dup.any(1)], ratio[:3][kept_dup.any(0)] - 0.05)
+
+
 def test_downsample_keeps_one_match_per_patch():
     rng = np.random.default_rng(1)
     pa = rng.uniform(-5, 170, (600, 2)).astype(np.float32)
