@@ -19,9 +19,6 @@ import numpy as np
 from sgl_jax.config import DataConfig
 from sgl_jax.geometry import PIXEL_CENTER_OFFSET, intrinsics
 
-# Luma weights (ITU-R BT.601) for the grey image that contrast and saturation blend with.
-_LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
-
 
 @dataclasses.dataclass(frozen=True)
 class Warp:
@@ -123,10 +120,10 @@ def jitter_colors(image: np.ndarray, rng: np.random.Generator, config: DataConfi
         for a in (config.aug_brightness, config.aug_contrast, config.aug_saturation)
     )
     pixels = image.astype(np.float32) * np.float32(brightness)
-    grey = pixels @ _LUMA
+    grey = cv2.cvtColor(pixels, cv2.COLOR_RGB2GRAY)  # BT.601 luma
     pixels = (pixels - grey.mean()) * np.float32(contrast) + grey.mean()
-    grey = pixels @ _LUMA
-    pixels = (pixels - grey[..., None]) * np.float32(saturation) + grey[..., None]
+    grey = cv2.cvtColor(pixels, cv2.COLOR_RGB2GRAY)[..., None]
+    pixels = (pixels - grey) * np.float32(saturation) + grey
     return np.clip(np.round(pixels), 0, 255).astype(np.uint8)
 
 

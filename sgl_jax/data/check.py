@@ -115,8 +115,6 @@ def check_scene(
     bounds = np.concatenate(bound_points) if bound_points else None
     cross = np.concatenate(distances) if distances else np.zeros(0)
     return {
-        "scene": name,
-        "root": str(scene.root),
         "layout": scene.layout,
         "train_frames": len(train),
         "test_frames": len(test),
@@ -127,6 +125,5 @@ def check_scene(
         if bounds is None
         else {"min": bounds.min(axis=0).tolist(), "max": bounds.max(axis=0).tolist()},
         "cross_view_depth_error_cm": float(np.median(cross) * 100.0) if len(cross) else None,
-        "cross_view_pairs": len(distances),
         "bad_frames": bad,
     }
