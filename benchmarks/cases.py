@@ -1,0 +1,464 @@
+"""The benchmark cases. Each ``run_*`` function returns result dicts (see ``benchmarks.run``)
+or raises :class:`Skip` when the module it measures does not exist yet or torch is absent."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import json
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from benchmarks.timing import load_average, median, time_alternating, xla_flops
+from sgl_jax import model
+from sgl_jax.config import Config, ModelConfig, load_preset
+
+PAPER_K = np.array([[525.0, 0.0, 320.0], [0.0, 525.0, 240.0], [0.0, 0.0, 1.0]])
+
+
+class Skip(Exception):
+    """The case cannot run here; the message says why (printed, and listed in the JSON)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Shape:
+    """One benchmarked configuration: which net, image size and batch."""
+
+    net: str  # "paper" (width 1.0) or "cpu" (the 7-Scenes cpu preset's net)
+    height: int
+    width: int
+    batch: int = 1
+
+    @property
+    def tag(self) -> str:
+        return f"{self.net}/{self.height}x{self.width}/b{self.batch}"
+
+
+@dataclasses.dataclass
+class Context:
+    smoke: bool
+    repeats: int
+    peak_gflops: float | None
+    use_torch: bool
+
+
+def require(name: str):
+    """The module ``name``; :class:`Skip` where it (or something it imports) is missing."""
+    try:
+        return importlib.import_module(name)
+    except ImportError as error:
+        raise Skip(f"{name} cannot be imported yet ({error})") from None
+
+
+def optional_module(name: str):
+    """The module ``name`` or None where :func:`require` would skip."""
+    try:
+        return require(name)
+    except Skip:
+        return None
+
+
+def torch_or_skip(ctx: Context):
+    if not ctx.use_torch:
+        return None
+    try:
+        import torch
+    except ImportError:
+        return None
+    return torch
+
+
+def model_config(net: str, smoke: bool) -> ModelConfig:
+    if smoke:
+        return ModelConfig(width=0.125, spatial_layers=2)
+    if net == "paper":
+        return load_preset("7scenes", "paper").model
+    return load_preset("7scenes", "cpu").model
+
+
+def random_params(config: ModelConfig, seed: int = 0) -> model.SGLParams:
+    """He-normal weights of the right shapes drawn with NumPy, zero biases.
+
+    Timings do not depend on the values, and ``model.init_params`` compiles its RNG graph for
+    about 20 CPU-seconds even for a tiny net (docs/PERFORMANCE.md), too slow for smoke runs.
+    """
+    dummy = jnp.zeros((1, 16, 16, 3), jnp.float32)
+    shapes = jax.eval_shape(model.SGLNet(config).init, jax.random.key(0), dummy)
+    rng = np.random.default_rng(seed)
+
+    def draw(leaf):
+        if len(leaf.shape) < 2:
+            return jnp.zeros(leaf.shape, leaf.dtype)
+        fan_in = int(np.prod(leaf.shape[:-1]))
+        return jnp.asarray(rng.normal(0.0, np.sqrt(2.0 / fan_in), leaf.shape).astype(leaf.dtype))
+
+    variables = jax.tree.map(draw, flax.core.unfreeze(shapes))
+    return model.SGLParams(variables=variables, scene_center=jnp.zeros(3), config=config)
+
+
+def scaled_K(height: int, width: int) -> np.ndarray:
+    """7-Scenes intrinsics scaled to ``height`` x ``width`` (K is never assumed centred)."""
+    scale = np.diag([width / 640.0, height / 480.0, 1.0])
+    return (scale @ PAPER_K).astype(np.float32)
+
+
+def synthetic_batch(shape: Shape, seed: int = 0) -> dict[str, np.ndarray]:
+    """A pipeline-shaped training batch of random images and depth targets in front of a
+    camera at the origin (fixed seed)."""
+    rng = np.random.default_rng(seed)
+    b, h, w = shape.batch, shape.height // 8, shape.width // 8
+    coords = rng.uniform(-1.0, 1.0, (b, h, w, 64, 3)).astype(np.float32)
+    coords[..., 2] += 3.0
+    return {
+        "image": rng.integers(0, 256, (b, shape.height, shape.width, 3), dtype=np.uint8),
+        "K": np.broadcast_to(scaled_K(shape.height, shape.width), (b, 3, 3)).copy(),
+        "cam_to_world": np.broadcast_to(np.eye(4, dtype=np.float32), (b, 4, 4)).copy(),
+        "coords": coords,
+        "valid": rng.random((b, h, w, 64)) < 0.9,
+        "has_depth": np.ones(b, bool),
+        "index": np.arange(b, dtype=np.int32),
+    }
+
+
+def result(
+    name: str,
+    ctx: Context,
+    jax_times: list[float],
+    torch_times: list[float] | None,
+    flops: float | None,
+    *,
+    items: int = 1,
+    **extra,
+) -> dict:
+    """One row of the table/JSON; ``items`` frames or images per timed call."""
+    jax_ms = median(jax_times)
+    torch_ms = median(torch_times) if torch_times else None
+    gflops = flops / (jax_ms * 1e-3) / 1e9 if flops else None
+    return {
+        "name": name,
+        "jax_ms": jax_ms,
+        "torch_ms": torch_ms,
+        "speedup_vs_torch": torch_ms / jax_ms if torch_ms else None,
+        "flops": flops,
+        "gflops_per_s": gflops,
+        "fraction_of_matmul_peak": gflops / ctx.peak_gflops if gflops and ctx.peak_gflops else None,
+        "items_per_s": items * 1e3 / jax_ms,
+        "jax_ms_min": min(jax_times),
+        "torch_ms_min": min(torch_times) if torch_times else None,
+        "repeats": len(jax_times),
+        "load_avg_1min": load_average(),
+        **extra,
+    }
+
+
+# --- PyTorch twin ------------------------------------------------------------------------
+
+
+def _torch_inputs(torch, images: np.ndarray, config: ModelConfig):
+    """uint8 NHWC -> normalised float NCHW view in channels_last memory (no copy of layout)."""
+    x = torch.from_numpy(images).permute(0, 3, 1, 2)
+    return ((x.float() / 255.0 - config.input_mean) / config.input_std).contiguous(
+        memory_format=torch.channels_last
+    )
+
+
+def torch_forward_fn(torch, config: ModelConfig, images: np.ndarray) -> Callable[[], object]:
+    from benchmarks import torch_twin
+
+    torch.manual_seed(0)
+    net = torch_twin.build(config).eval()
+    raw = torch.from_numpy(images)
+
+    def run():
+        with torch.inference_mode():
+            x = raw.permute(0, 3, 1, 2).float().div(255.0).sub(config.input_mean)
+            x = x.div(config.input_std).contiguous(memory_format=torch.channels_last)
+            return net(x)
+
+    return run
+
+
+def torch_train_fn(torch, config: ModelConfig, batch: dict) -> Callable[[], object]:
+    """The twin step: forward, L1 coordinates + BCE confidence, backward, Adam."""
+    from benchmarks import torch_twin
+
+    torch.manual_seed(0)
+    net = torch_twin.build(config).train()
+    opt = torch.optim.Adam(net.parameters(), lr=1e-4)
+    x = _torch_inputs(torch, batch["image"], config)
+    h, w = batch["image"].shape[1] // 8, batch["image"].shape[2] // 8
+    coord_target = torch.zeros(x.shape[0], 3, h, w).contiguous(memory_format=torch.channels_last)
+    conf_target = torch.full((x.shape[0], 64, h, w), 0.5).contiguous(
+        memory_format=torch.channels_last
+    )
+
+    def run():
+        opt.zero_grad(set_to_none=True)
+        coords, conf = net(x)
+        loss = (coords - coord_target).abs().mean() + torch.nn.functional.binary_cross_entropy(
+            conf.clamp(1e-6, 1 - 1e-6), conf_target
+        )
+        loss.backward()
+        opt.step()
+        return loss.item()
+
+    return run
+
+
+# --- JAX ---------------------------------------------------------------------------------
+
+
+def twin_loss(variables, params: model.SGLParams, images):
+    """The loss of the twin step (same in both frameworks): L1 + BCE against fixed targets."""
+    coords, conf = model.apply(params.replace(variables=variables), images)
+    conf = jnp.clip(conf, 1e-6, 1 - 1e-6)
+    bce = -(0.5 * jnp.log(conf) + 0.5 * jnp.log1p(-conf))
+    return jnp.mean(jnp.abs(coords)) + jnp.mean(bce)
+
+
+def jax_twin_step(params: model.SGLParams, images: jax.Array, donate: bool = True):
+    """A jitted, donated twin step and its initial carry ``(variables, opt_state)``."""
+    opt = optax.adam(1e-4)
+
+    def step(variables, opt_state, images):
+        loss, grads = jax.value_and_grad(twin_loss)(variables, params, images)
+        updates, opt_state = opt.update(grads, opt_state, variables)
+        return optax.apply_updates(variables, updates), opt_state, loss
+
+    jitted = jax.jit(step, donate_argnums=(0, 1) if donate else ())
+    # A private copy: the step donates (frees) its input buffers, and ``params`` stays usable.
+    variables = jax.tree.map(jnp.copy, params.variables)
+    return jitted, (variables, opt.init(variables))
+
+
+class Carry:
+    """Calls a jitted step repeatedly, threading its (donated) state through the calls."""
+
+    def __init__(self, compiled, state: tuple, *args):
+        self.compiled, self.state, self.args = compiled, state, args
+
+    def __call__(self):
+        out = self.compiled(*self.state, *self.args)
+        out = jax.block_until_ready(out)
+        self.state = tuple(out[: len(self.state)])
+        return out
+
+
+def run_forward(ctx: Context, shape: Shape) -> list[dict]:
+    cfg = model_config(shape.net, ctx.smoke)
+    params = random_params(cfg)
+    images_np = synthetic_batch(shape)["image"]
+    images = jnp.asarray(images_np)
+    compiled = jax.jit(model.apply).lower(params, images).compile()
+    fns = {"jax": lambda: jax.block_until_ready(compiled(params, images))}
+    torch = torch_or_skip(ctx)
+    if torch is not None:
+        fns["torch"] = torch_forward_fn(torch, cfg, images_np)
+    times = time_alternating(fns, ctx.repeats)
+    return [
+        result(
+            f"forward/{shape.tag}",
+            ctx,
+            times["jax"],
+            times.get("torch"),
+            xla_flops(compiled),
+            items=shape.batch,
+            unit="ms per batch",
+        )
+    ]
+
+
+def run_train(ctx: Context, shape: Shape) -> list[dict]:
+    """The twin step (identical in JAX and PyTorch) and, where ``sgl_jax.train`` provides it,
+    the real stage-1 step, timed alternately with the PyTorch twin step."""
+    cfg = model_config(shape.net, ctx.smoke)
+    params = random_params(cfg)
+    batch_np = synthetic_batch(shape)
+    images = jnp.asarray(batch_np["image"])
+    step, carry = jax_twin_step(params, images)
+    twin = step.lower(*carry, images).compile()
+    fns = {"twin": Carry(twin, carry, images)}
+    flops = {"twin": xla_flops(twin)}
+    train = optional_module("sgl_jax.train")
+    if train is not None:
+        config = dataclasses.replace(Config(), model=cfg)
+        own = params.replace(variables=jax.tree.map(jnp.copy, params.variables))
+        state = train.create_train_state(own, config.train, stage=1)
+        batch = {k: jnp.asarray(v) for k, v in batch_np.items()}
+        key = jax.random.key(0)
+        stage1 = train.train_step_stage1.lower(state, batch, key, config).compile()
+        fns["stage1"] = Carry(stage1, (state,), batch, key)
+        flops["stage1"] = xla_flops(stage1)
+    else:
+        print(
+            "  sgl_jax.train cannot be imported yet: only the twin step is timed", file=sys.stderr
+        )
+    torch = torch_or_skip(ctx)
+    if torch is not None:
+        fns["torch"] = torch_train_fn(torch, cfg, batch_np)
+    times = time_alternating(fns, ctx.repeats)
+    rows = [
+        result(
+            f"train_twin/{shape.tag}",
+            ctx,
+            times["twin"],
+            times.get("torch"),
+            flops["twin"],
+            items=shape.batch,
+            unit="ms per step",
+            note="forward + L1 coords + BCE conf + Adam, same step in both frameworks",
+        )
+    ]
+    if "stage1" in fns:
+        rows.append(
+            result(
+                f"train_stage1/{shape.tag}",
+                ctx,
+                times["stage1"],
+                times.get("torch"),
+                flops["stage1"],
+                items=shape.batch,
+                unit="ms per step",
+                note="sgl_jax.train.train_step_stage1 (full stage-1 loss, clip + AdamW); "
+                "torch column is the twin step",
+            )
+        )
+    return rows
+
+
+def run_train_stage2(ctx: Context, shape: Shape) -> list[dict]:
+    train = require("sgl_jax.train")
+    if not hasattr(train, "train_step_stage2"):
+        raise Skip("sgl_jax.train.train_step_stage2 does not exist yet")
+    raise Skip("stage-2 step benchmark not wired yet (needs bundles from sgl_jax.bundles)")
+
+
+def pnp_problem(n: int, outlier_fraction: float, seed: int = 0):
+    """``n`` correspondences of a known pose at 480x640 with a fraction of gross outliers."""
+    rng = np.random.default_rng(seed)
+    K = PAPER_K.astype(np.float64)
+    pixels = np.stack([rng.uniform(0, 640, n), rng.uniform(0, 480, n)], -1)
+    depth = rng.uniform(1.0, 5.0, n)
+    rays = np.linalg.solve(K, np.concatenate([pixels, np.ones((n, 1))], 1).T).T
+    cam = rays * depth[:, None]
+    angle = 0.3
+    R = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]])
+    t = np.array([0.1, -0.2, 0.5])
+    world = (cam - t) @ R  # x_cam = R x_world + t
+    bad = rng.random(n) < outlier_fraction
+    world[bad] += rng.normal(0.0, 2.0, (bad.sum(), 3))
+    pixels = pixels + rng.normal(0.0, 0.5, pixels.shape)
+    return world.astype(np.float32), pixels.astype(np.float32), np.ones(n, bool), K
+
+
+def run_pnp(ctx: Context, outlier_fraction: float) -> list[dict]:
+    pnp = require("sgl_jax.pnp")
+    from sgl_jax.config import PnPConfig
+
+    n = 300 if ctx.smoke else 4800
+    points3d, points2d, mask, K = pnp_problem(n, outlier_fraction)
+    config = PnPConfig()
+    fn = lambda: pnp.solve_pnp_ransac_host(points3d, points2d, mask, K, config)  # noqa: E731
+    times = time_alternating({"jax": fn}, ctx.repeats)
+    return [
+        result(
+            f"pnp_ransac/{n}pts/{round(outlier_fraction * 100)}pct_outliers",
+            ctx,
+            times["jax"],
+            None,
+            None,
+            unit="ms per frame (OpenCV on the host)",
+        )
+    ]
+
+
+def run_predict(ctx: Context, shape: Shape) -> list[dict]:
+    api = require("sgl_jax.api")
+    cfg = model_config(shape.net, ctx.smoke)
+    params = random_params(cfg)
+    image = synthetic_batch(shape)["image"][0]
+    K = scaled_K(shape.height, shape.width)
+    fn = lambda: jax.block_until_ready(api.predict(params, image, K))  # noqa: E731
+    times = time_alternating({"jax": fn}, ctx.repeats)
+    return [
+        result(
+            f"predict/{shape.tag}",
+            ctx,
+            times["jax"],
+            None,
+            None,
+            unit="ms per frame end to end (random weights)",
+        )
+    ]
+
+
+def run_evaluate(ctx: Context, shape: Shape, frames: int) -> list[dict]:
+    evaluate = require("sgl_jax.evaluate")
+    from sgl_jax.data import Frame
+
+    cfg = model_config(shape.net, ctx.smoke)
+    params = random_params(cfg)
+    images = synthetic_batch(dataclasses.replace(shape, batch=frames))["image"]
+    K = scaled_K(shape.height, shape.width).astype(np.float64)
+    scene = [
+        Frame(image=img, K=K, cam_to_world=np.eye(4), depth=None, name=f"bench/frame-{i:06d}")
+        for i, img in enumerate(images)
+    ]
+    config = dataclasses.replace(Config(), model=cfg)
+    run = lambda: evaluate.evaluate_scene(  # noqa: E731
+        params, scene, config, batch_size=shape.batch, progress=False
+    )
+    times = time_alternating({"jax": run}, ctx.repeats)
+    return [
+        result(
+            f"evaluate/{shape.tag}/{frames}frames",
+            ctx,
+            times["jax"],
+            None,
+            None,
+            items=frames,
+            unit="ms per evaluate_scene call; items_per_s = frames/s",
+        )
+    ]
+
+
+def run_pipeline(ctx: Context) -> list[dict]:
+    require("sgl_jax.data.pipeline")
+    raise Skip("data pipeline benchmark not wired yet")
+
+
+def run_peak_rss(ctx: Context, shape: Shape, steps: int) -> list[dict]:
+    """Peak RSS of a child process that builds the net and runs ``steps`` training steps
+    (the child reports its own ``getrusage`` maximum, so nothing else in this run counts)."""
+    command = [sys.executable, "-m", "benchmarks.rss_probe", "--net", shape.net]
+    command += ["--height", str(shape.height), "--width", str(shape.width)]
+    command += ["--batch", str(shape.batch), "--steps", str(steps)]
+    command += ["--smoke"] if ctx.smoke else []
+    start = time.perf_counter()
+    out = subprocess.run(command, capture_output=True, text=True, env=dict(os.environ))
+    if out.returncode != 0:
+        raise RuntimeError(f"{' '.join(command)} failed:\n{out.stderr[-2000:]}")
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    return [
+        {
+            "name": f"peak_rss/{report['step']}/{shape.tag}",
+            "jax_ms": (time.perf_counter() - start) * 1e3,
+            "torch_ms": None,
+            "speedup_vs_torch": None,
+            "flops": None,
+            "gflops_per_s": None,
+            "fraction_of_matmul_peak": None,
+            "peak_rss_mib": report["peak_rss_mib"],
+            "unit": f"ms for the whole child process ({steps} steps incl. compile)",
+            "load_avg_1min": load_average(),
+        }
+    ]

@@ -1,0 +1,79 @@
+"""Timing primitives: alternating JAX/PyTorch repeats, the fp32 matmul peak, XLA FLOPs, load."""
+
+from __future__ import annotations
+
+import os
+import statistics
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+
+def load_average() -> float:
+    """1-minute load average (other processes share the cores; recorded with every case)."""
+    return os.getloadavg()[0]
+
+
+def time_alternating(
+    fns: dict[str, Callable[[], object]], repeats: int, warmup: int = 1
+) -> dict[str, list[float]]:
+    """Wall-clock ms of each callable, run in turn ``repeats`` times after ``warmup`` rounds.
+
+    Each callable must block until its result is ready. Interleaving the frameworks exposes
+    them to the same machine load, so their ratio is meaningful even when absolute times move.
+    """
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append((time.perf_counter() - start) * 1e3)
+    return times
+
+
+def median(values: list[float]) -> float:
+    return float(statistics.median(values))
+
+
+def xla_flops(compiled) -> float | None:
+    """FLOPs of a compiled XLA executable from its cost analysis (None where unavailable)."""
+    try:
+        analysis = compiled.cost_analysis()
+    except Exception:  # noqa: BLE001 - some backends do not implement cost analysis
+        return None
+    if isinstance(analysis, (list, tuple)):
+        analysis = analysis[0] if analysis else None
+    if not analysis or "flops" not in analysis:
+        return None
+    return float(analysis["flops"])
+
+
+def matmul_peak(size: int, repeats: int) -> dict[str, float]:
+    """Achieved fp32 GFLOP/s of a ``size`` x ``size`` matmul in NumPy, jax.numpy and torch."""
+    import jax
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((size, size), dtype=np.float32)
+    b = rng.standard_normal((size, size), dtype=np.float32)
+    ja, jb = jnp.asarray(a), jnp.asarray(b)
+    jmatmul = jax.jit(jnp.matmul)
+    fns = {
+        "numpy": lambda: np.matmul(a, b),
+        "jax": lambda: jmatmul(ja, jb).block_until_ready(),
+    }
+    try:
+        import torch
+
+        ta, tb = torch.from_numpy(a), torch.from_numpy(b)
+        fns["torch"] = lambda: torch.matmul(ta, tb)
+    except ImportError:
+        pass
+    times = time_alternating(fns, repeats)
+    flops = 2.0 * size**3
+    # The best repeat: the peak is what the machine can do, not what the load allowed.
+    return {name: flops / (min(ms) * 1e-3) / 1e9 for name, ms in times.items()}

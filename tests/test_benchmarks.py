@@ -1,0 +1,134 @@
+"""The benchmark harness (smoke mode), the PyTorch twin and the XLA CPU flag set-up."""
+
+import json
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from benchmarks import cases
+from sgl_jax import model, runtime
+from sgl_jax.config import ModelConfig
+
+torch = pytest.importorskip("torch")
+from benchmarks import torch_twin  # noqa: E402  (needs torch)
+
+
+def _shapes_param_count(config: ModelConfig) -> int:
+    dummy = jnp.zeros((1, 16, 16, 3))
+    shapes = jax.eval_shape(model.SGLNet(config).init, jax.random.key(0), dummy)
+    return sum(int(np.prod(leaf.shape)) for leaf in jax.tree.leaves(shapes))
+
+
+@pytest.mark.parametrize(
+    "config",
+    [ModelConfig(), ModelConfig(width=0.25), ModelConfig(width=0.1, spatial_layers=6)],
+    ids=["paper", "cpu", "narrow-s6"],
+)
+def test_twin_has_the_flax_parameter_count(config):
+    assert torch_twin.param_count(torch_twin.build(config)) == _shapes_param_count(config)
+
+
+def test_twin_rejects_transformer_spatial_block():
+    with pytest.raises(ValueError, match="spatial_block='conv'"):
+        torch_twin.build(ModelConfig(spatial_block="transformer"))
+
+
+@pytest.mark.parametrize("size", [(16, 24), (40, 32)])
+def test_twin_computes_what_the_flax_model_computes(size):
+    config = ModelConfig(width=0.125, spatial_layers=2)
+    params = cases.random_params(config, seed=1)
+    images = np.random.default_rng(0).integers(0, 256, (2, *size, 3), dtype=np.uint8)
+    coords, conf = jax.jit(model.apply)(params, jnp.asarray(images))
+    net = torch_twin.load_flax_variables(torch_twin.build(config).eval(), params.variables)
+    x = cases._torch_inputs(torch, images, config)
+    with torch.no_grad():
+        t_coords, t_conf = net(x)
+    np.testing.assert_allclose(t_coords.permute(0, 2, 3, 1).numpy(), coords, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(t_conf.permute(0, 2, 3, 1).numpy(), conf, rtol=1e-4, atol=1e-5)
+    assert coords.shape == (2, size[0] // 8, size[1] // 8, 3)
+
+
+def _in_bounds_taps(size: int, kernel: int, stride: int, pad: int) -> int:
+    """Kernel taps that land inside the input, summed over the output positions of one axis."""
+    outputs = (size + 2 * pad - kernel) // stride + 1
+    return sum(sum(0 <= o * stride - pad + t < size for t in range(kernel)) for o in range(outputs))
+
+
+def _conv_flops(config: ModelConfig, height: int, width: int) -> float:
+    """2 x the multiply-adds of every convolution of the twin over in-bounds taps (XLA's cost
+    analysis does not count the zero padding), from hooks on its layers."""
+    total = []
+
+    def hook(module, inputs, output):
+        _, _, h, w = inputs[0].shape
+        (k, _), (s, _), (p, _) = module.kernel_size, module.stride, module.padding
+        taps = _in_bounds_taps(h, k, s, p) * _in_bounds_taps(w, k, s, p)
+        total.append(2.0 * taps * module.in_channels * module.out_channels)
+
+    net = torch_twin.build(config)
+    for layer in net.modules():
+        if isinstance(layer, torch.nn.Conv2d):
+            layer.register_forward_hook(hook)
+    with torch.no_grad():
+        net(torch.zeros(1, 3, height, width).contiguous(memory_format=torch.channels_last))
+    return sum(total)
+
+
+def test_smoke_run_writes_the_documented_json(tmp_path):
+    out = tmp_path / "bench.json"
+    from benchmarks import run
+
+    # The backend of this test process is already up, so the XLA flags cannot apply anyway.
+    argv = ["--smoke", "--no-xla-config", "--json", str(out), "--cases", "forward/*", "train/*"]
+    report = run.main(argv + ["pnp*"])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(report))
+    by_name = {c["name"]: c for c in report["cases"]}
+    assert {"forward/cpu/32x48/b1", "train_twin/cpu/32x48/b2"} <= set(by_name)
+    for case in report["cases"]:
+        for key in ("jax_ms", "torch_ms", "speedup_vs_torch", "flops", "gflops_per_s"):
+            assert key in case
+        assert case["jax_ms"] > 0
+        if case["torch_ms"] is not None:
+            assert case["speedup_vs_torch"] == pytest.approx(case["torch_ms"] / case["jax_ms"])
+    forward = by_name["forward/cpu/32x48/b1"]
+    convs = _conv_flops(cases.model_config("cpu", smoke=True), 32, 48)
+    # XLA counts the convolutions plus a few elementwise ops (bias, ReLU, normalisation).
+    assert convs <= forward["flops"] <= 1.2 * convs
+    assert forward["fraction_of_matmul_peak"] == pytest.approx(
+        forward["gflops_per_s"] / max(report["meta"]["matmul_peak_gflops"].values())
+    )
+    assert all(s["reason"] for s in report["skipped"])
+
+
+def test_merge_xla_flags_keeps_the_users_setting():
+    merged = runtime.merge_xla_flags(
+        "--xla_cpu_use_thunk_runtime=false --xla_cpu_experimental_ynn_fusion_type=dot",
+        ["--xla_cpu_experimental_ynn_fusion_type=", "--xla_cpu_enable_fast_math=false"],
+    )
+    assert merged.split() == [
+        "--xla_cpu_use_thunk_runtime=false",
+        "--xla_cpu_experimental_ynn_fusion_type=dot",
+        "--xla_cpu_enable_fast_math=false",
+    ]
+
+
+def test_configure_xla_leaves_accelerator_runs_alone(monkeypatch):
+    monkeypatch.setenv("JAX_PLATFORMS", "cuda,cpu")
+    monkeypatch.setenv("XLA_FLAGS", "--xla_dump_to=/tmp/x")
+    assert runtime.configure_xla_for_cpu(["--xla_cpu_enable_fast_math=false"]) == (
+        "--xla_dump_to=/tmp/x"
+    )
+
+
+def test_configure_xla_warns_once_the_backend_is_up(monkeypatch):
+    jax.devices()  # the backend of this test process is initialised
+    monkeypatch.delenv("JAX_PLATFORMS", raising=False)
+    monkeypatch.delenv("JAX_PLATFORM_NAME", raising=False)
+    monkeypatch.setenv("XLA_FLAGS", "")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert runtime.configure_xla_for_cpu(["--xla_cpu_enable_fast_math=false"]) == ""
+    assert any("after JAX initialised" in str(w.message) for w in caught)
