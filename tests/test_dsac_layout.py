@@ -177,8 +177,8 @@ def test_scenes_in_each_layout_pass_check_data(tmp_path):
     COLMAP project: check-data accepts each, and the rewritten scene is as consistent."""
     data = tmp_path / "data"
     small = SyntheticSceneConfig(
-        width=64, height=48, train_sequences=1, train_frames=4, test_sequences=1, test_frames=2
-    )
+        width=64, height=48, train_sequences=1, train_frames=40, test_sequences=1, test_frames=2
+    )  # 40 frames: enough overlap between frames 10 apart for check-data's cross-view check
     make_scene(data / "room", small, seed=0, workers=1, progress=False)
     for which, frames in open_seven_scenes(data / "room", Problems(skip=False)).items():
         for i in range(len(frames)):
@@ -204,11 +204,12 @@ def test_scenes_in_each_layout_pass_check_data(tmp_path):
                 np.testing.assert_allclose(
                     report["scene_bounds"][side], original["scene_bounds"][side], atol=1e-3
                 )
-            # DSAC*-layout names ("seq-01-frame-000000") must still give neighbouring pairs.
-            assert report["cross_view_pairs"] == original["cross_view_pairs"], "pairs by name"
-            if original["cross_view_depth_error_cm"] is not None:
-                error = report["cross_view_depth_error_cm"]
-                assert abs(error - original["cross_view_depth_error_cm"]) < 0.1
+            # Same cross-view consistency; DSAC*-layout names ("seq-01-frame-000000") must
+            # still be grouped into sequences for check-data's neighbouring pairs.
+            reference = original["cross_view_depth_error_cm"]
+            assert reference is not None
+            error = report["cross_view_depth_error_cm"]
+            assert error is not None and abs(error - reference) < 0.1, (error, reference)
 
 
 def test_augmented_general_K_targets_land_on_the_source_surface(tmp_path):
