@@ -141,7 +141,7 @@ def test_model_round_trip_poses_intrinsics_and_observations(tmp_path, fmt):
     assert model.cameras[3].model == "OPENCV" and model.cameras[3].width == WIDTH
     np.testing.assert_array_equal(model.points.ids, point_ids)
     np.testing.assert_array_equal(model.points.rgb[0], [10, 20, 30])
-    assert len(model.points.tracks[4]) == len(images)
+    np.testing.assert_array_equal(model.points.track(4), [[im[0], 4] for im in images])
     for image_id, camera_id, R, t, _, _, _ in images:
         image = model.images[image_id]
         assert image.name == image_file_name(image_id) and image.camera_id == camera_id
@@ -167,7 +167,8 @@ def test_text_and_binary_agree(tmp_path):
     for image_id in a.images:
         np.testing.assert_array_equal(a.images[image_id].xys, b.images[image_id].xys)
         np.testing.assert_array_equal(a.images[image_id].qvec, b.images[image_id].qvec)
-    np.testing.assert_array_equal(a.points.xyz, b.points.xyz)
+    for field in ("ids", "xyz", "rgb", "error", "tracks", "track_offsets"):
+        np.testing.assert_array_equal(getattr(a.points, field), getattr(b.points, field))
 
 
 def test_intrinsics_of_each_model():
@@ -247,6 +248,14 @@ def test_bad_files_are_named(tmp_path):
     (tmp_path / "images.bin").write_bytes(data[:-5])
     with pytest.raises(ValueError, match="images.bin: truncated"):
         colmap.read_model(tmp_path)
+    points = (tmp_path / "points3D.bin").read_bytes()
+    for cut in (3, 60):  # inside the last track / inside the last point's header
+        (tmp_path / "points3D.bin").write_bytes(points[:-cut])
+        with pytest.raises(ValueError, match="points3D.bin: truncated"):
+            colmap.read_points3d_binary(tmp_path / "points3D.bin")
+    (tmp_path / "points3D.bin").write_bytes(points + b"\0")
+    with pytest.raises(ValueError, match="1 trailing bytes"):
+        colmap.read_points3d_binary(tmp_path / "points3D.bin")
     (tmp_path / "cameras.txt").write_text("1 PINHOLE 64 48 60 52 30\n")
     with pytest.raises(ValueError, match=r"cameras.txt:1: model PINHOLE needs 4"):
         colmap.read_cameras_text(tmp_path / "cameras.txt")

@@ -86,13 +86,20 @@ class Image:
 @dataclasses.dataclass(frozen=True)
 class Points3D:
     """All 3D points: ``ids`` [P] int64, ``xyz`` [P, 3] float64, ``rgb`` [P, 3] uint8,
-    ``error`` [P] float64, ``tracks`` list of [L, 2] int32 (image_id, point2D_idx)."""
+    ``error`` [P] float64; the tracks of all points concatenated, ``tracks`` [T, 2] int32
+    (image_id, point2D_idx), point i's in rows ``track_offsets[i]:track_offsets[i + 1]``
+    (``track_offsets`` [P + 1] int64; one flat array, not a million small ones)."""
 
     ids: np.ndarray
     xyz: np.ndarray
     rgb: np.ndarray
     error: np.ndarray
-    tracks: list[np.ndarray]
+    tracks: np.ndarray
+    track_offsets: np.ndarray
+
+    def track(self, row: int) -> np.ndarray:
+        """The track [L, 2] int32 of the point in row ``row``."""
+        return self.tracks[self.track_offsets[row] : self.track_offsets[row + 1]]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -206,12 +213,14 @@ def read_points3d_text(path: str | Path) -> Points3D:
         rgb.append([int(v) for v in elems[4:7]])
         error.append(float(elems[7]))
         tracks.append(np.array(elems[8:], np.int32).reshape(-1, 2))
+    lengths = [len(track) for track in tracks]
     return Points3D(
         np.array(ids, np.int64),
         np.array(xyz, np.float64).reshape(-1, 3),
         np.array(rgb, np.uint8).reshape(-1, 3),
         np.array(error, np.float64),
-        tracks,
+        np.concatenate(tracks) if tracks else np.zeros((0, 2), np.int32),
+        np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
     )
 
 
@@ -271,6 +280,10 @@ def read_cameras_binary(path: str | Path) -> dict[int, Camera]:
 
 _POINT2D = np.dtype([("x", "<f8"), ("y", "<f8"), ("id", "<i8")])
 _TRACK = np.dtype([("image_id", "<i4"), ("point2d_idx", "<i4")])
+_POINT_HEADER = np.dtype(
+    [("id", "<u8"), ("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
+    + [("r", "u1"), ("g", "u1"), ("b", "u1"), ("error", "<f8")]
+)  # packed: 43 bytes, as COLMAP writes it
 
 
 def read_images_binary(path: str | Path) -> dict[int, Image]:
@@ -301,18 +314,36 @@ def read_points3d_binary(path: str | Path) -> Points3D:
     error, uint64 L, then L x (int32 image_id, int32 point2D_idx)."""
     reader = _Reader(Path(path))
     count = reader.unpack("<Q")[0]
-    ids = np.empty(count, np.int64)
-    xyz = np.empty((count, 3), np.float64)
-    rgb = np.empty((count, 3), np.uint8)
-    error = np.empty(count, np.float64)
-    tracks = []
+    # Only the track lengths need a sequential walk; the records are then gathered at once.
+    starts = np.empty(count, np.int64)
+    lengths = np.empty(count, np.int64)
+    offset = reader.offset
     for i in range(count):
-        values = reader.unpack("<Q3d3Bd")
-        ids[i], xyz[i], rgb[i], error[i] = values[0], values[1:4], values[4:7], values[7]
-        track = reader.array(_TRACK, reader.unpack("<Q")[0])
-        tracks.append(np.stack([track["image_id"], track["point2d_idx"]], axis=-1))
+        if offset + _POINT_HEADER.itemsize + 8 > len(reader.data):
+            raise ValueError(f"{path}: truncated at byte {offset} (point {i} of {count})")
+        starts[i] = offset
+        lengths[i] = struct.unpack_from("<Q", reader.data, offset + _POINT_HEADER.itemsize)[0]
+        offset += _POINT_HEADER.itemsize + 8 + _TRACK.itemsize * int(lengths[i])
+    if offset > len(reader.data):
+        raise ValueError(f"{path}: truncated (the last track runs past the end)")
+    reader.offset = offset
     reader.done()
-    return Points3D(ids, xyz, rgb, error, tracks)
+    data = np.frombuffer(reader.data, np.uint8)
+    header_bytes = data[starts[:, None] + np.arange(_POINT_HEADER.itemsize)]
+    header = header_bytes.reshape(-1).view(_POINT_HEADER)
+    track_bytes = _TRACK.itemsize * lengths
+    first = starts + _POINT_HEADER.itemsize + 8
+    begin = np.concatenate([[0], np.cumsum(track_bytes)])
+    index = np.repeat(first - begin[:-1], track_bytes) + np.arange(begin[-1])
+    track = data[index].view(_TRACK)
+    return Points3D(
+        header["id"].astype(np.int64),
+        np.stack([header["x"], header["y"], header["z"]], axis=-1),
+        np.stack([header["r"], header["g"], header["b"]], axis=-1),
+        header["error"].astype(np.float64),
+        np.stack([track["image_id"], track["point2d_idx"]], axis=-1).astype(np.int32),
+        np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
+    )
 
 
 def find_model_files(model_dir: str | Path) -> str:
