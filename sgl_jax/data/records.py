@@ -13,6 +13,7 @@ import logging
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+import chex
 import cv2
 import numpy as np
 
@@ -54,6 +55,24 @@ class Frame:
     name: str
     sparse_pixels: np.ndarray | None = None
     sparse_points: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        image = self.image
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise ValueError(
+                f"{self.name}: image must be [H, W, 3] uint8, got {image.dtype} {image.shape}"
+            )
+        chex.assert_shape(self.K, (3, 3))
+        chex.assert_shape(self.cam_to_world, (4, 4))
+        if self.depth is not None and self.depth.shape != image.shape[:2]:
+            raise ValueError(
+                f"{self.name}: depth {self.depth.shape} does not match image {image.shape[:2]}"
+            )
+        if (self.sparse_pixels is None) != (self.sparse_points is None):
+            raise ValueError(f"{self.name}: sparse_pixels and sparse_points come together")
+        if self.sparse_pixels is not None:
+            chex.assert_shape(self.sparse_pixels, (None, 2))
+            chex.assert_shape(self.sparse_points, (len(self.sparse_pixels), 3))
 
 
 class Problems:

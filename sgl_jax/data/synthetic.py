@@ -12,6 +12,7 @@ Everything is a pure function of the config and the seed.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import re
 import time
@@ -19,6 +20,8 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
 import cv2
+import jax
+import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
@@ -77,11 +80,13 @@ _LIGHT_FALLOFF_M = 3.0
 
 @dataclasses.dataclass(frozen=True)
 class Room:
-    """Geometry and textures. Face f: room faces 0..5 (2 * axis + side), box b: 6 + 6b + ...
+    """Geometry and textures. Face ids: room 2 * axis + side (0..5), box b 6 + 6b + 2 * axis
+    + side (side 0 = the lo plane).
 
     atlas [Ha, Wa, 3] uint8 holds every face's texture; per face [F]: row0, col0, rows, cols
-    (its block in the atlas), u_axis, v_axis (world axes along columns / rows), origin [F, 3]
-    (world point of texel (0, 0)), normal [F, 3] (facing into the free space).
+    (its block in the atlas; columns run along the lower of the two other world axes, rows
+    along the higher), origin [F, 3] (world point of texel (0, 0)), normal [F, 3] (facing
+    into the free space).
     """
 
     size: np.ndarray
@@ -91,8 +96,6 @@ class Room:
     col0: np.ndarray
     rows: np.ndarray
     cols: np.ndarray
-    u_axis: np.ndarray
-    v_axis: np.ndarray
     origin: np.ndarray
     normal: np.ndarray
     texels_per_metre: float
@@ -167,14 +170,12 @@ def build_room(config: SyntheticSceneConfig, seed: int) -> Room:
     tpm = config.texels_per_metre
     faces = _faces(size, _BOXES)
     poor_faces = {_CEILING_FACE} | {6 + 6 * b + k for b in _POOR_BOXES for k in range(6)}
-    textures, u_axes, v_axes, origins, normals = [], [], [], [], []
+    textures, origins, normals = [], [], []
     for face, (axis, lo, hi, normal) in enumerate(faces):
         u_axis, v_axis = [a for a in range(3) if a != axis]
         cols = int(np.ceil((hi[u_axis] - lo[u_axis]) * tpm)) + 1
         rows = int(np.ceil((hi[v_axis] - lo[v_axis]) * tpm)) + 1
         textures.append(_texture(rng, rows, cols, tpm, face in poor_faces))
-        u_axes.append(u_axis)
-        v_axes.append(v_axis)
         origins.append(lo)
         normals.append(normal)
     rows = np.array([t.shape[0] for t in textures])
@@ -191,12 +192,51 @@ def build_room(config: SyntheticSceneConfig, seed: int) -> Room:
         col0=col0,
         rows=rows,
         cols=cols,
-        u_axis=np.array(u_axes),
-        v_axis=np.array(v_axes),
         origin=np.array(origins),
         normal=np.array(normals),
         texels_per_metre=tpm,
     )
+
+
+@functools.partial(jax.jit, static_argnames=("width", "height"))
+def _cast(K_inv, R, origin, size, boxes, *, width: int, height: int):
+    """Traced core of :func:`cast_rays`; XLA fuses the per-ray slab tests into one pass."""
+    ys, xs = jnp.meshgrid(
+        jnp.arange(height, dtype=jnp.float32) + PIXEL_CENTER_OFFSET,
+        jnp.arange(width, dtype=jnp.float32) + PIXEL_CENTER_OFFSET,
+        indexing="ij",
+    )
+    camera = [K_inv[i, 0] * xs + K_inv[i, 1] * ys + K_inv[i, 2] for i in range(3)]
+    rays = [R[i, 0] * camera[0] + R[i, 1] * camera[1] + R[i, 2] * camera[2] for i in range(3)]
+    inverse = [1.0 / jnp.where(r == 0.0, 1e-12, r) for r in rays]
+    positive = [r > 0 for r in rays]
+    t, face = None, None
+    for axis in range(3):
+        exit_t = (jnp.where(positive[axis], size[axis], 0.0) - origin[axis]) * inverse[axis]
+        exit_face = 2 * axis + positive[axis].astype(jnp.int32)
+        if t is None:
+            t, face = exit_t, exit_face
+        else:
+            closer = exit_t < t
+            t, face = jnp.where(closer, exit_t, t), jnp.where(closer, exit_face, face)
+    for box in range(boxes.shape[0]):
+        near = far = near_face = None
+        for axis in range(3):
+            t_lo = (boxes[box, 0, axis] - origin[axis]) * inverse[axis]
+            t_hi = (boxes[box, 1, axis] - origin[axis]) * inverse[axis]
+            enter, leave = jnp.minimum(t_lo, t_hi), jnp.maximum(t_lo, t_hi)
+            # a ray travelling in +axis enters a box through its lo face (side 0)
+            enter_face = 6 + 6 * box + 2 * axis + (~positive[axis]).astype(jnp.int32)
+            if near is None:
+                near, far, near_face = enter, leave, enter_face
+            else:
+                later = enter > near
+                near = jnp.where(later, enter, near)
+                near_face = jnp.where(later, enter_face, near_face)
+                far = jnp.minimum(far, leave)
+        hit = (near <= far) & (near > 1e-6) & (near < t)
+        t, face = jnp.where(hit, near, t), jnp.where(hit, near_face, face)
+    return t, face, jnp.stack(rays)
 
 
 def cast_rays(
@@ -206,109 +246,59 @@ def cast_rays(
 
     ``rays`` [3, H, W] float32 are world directions scaled so that ``t`` is the z-depth.
     The camera must lie inside the room and outside every box; every ray hits a room face.
-    Arrays are component-major because NumPy reductions over a length-3 last axis are far
-    slower than elementwise operations on three contiguous planes; a box is tested only in the
-    image window its projected corners span.
+    Runs jitted (XLA fuses the slab tests; several times faster than NumPy's temporaries).
     """
-    rays = _rays(K, cam_to_world, width, height)
-    origin = cam_to_world[:3, 3]
-    d = np.where(rays == 0.0, np.float32(1e-12), rays)
-    inv = (1.0 / d).astype(np.float32)
-    positive = d > 0
-    o = origin.astype(np.float32)
-    t, face = None, None
-    for axis in range(3):
-        exit_t = (np.where(positive[axis], np.float32(room.size[axis]), 0) - o[axis]) * inv[axis]
-        exit_face = 2 * axis + positive[axis]
-        if t is None:
-            t, face = exit_t, exit_face.astype(np.int64)
-        else:
-            closer = exit_t < t
-            t, face = np.where(closer, exit_t, t), np.where(closer, exit_face, face)
-    for box, (lo, hi) in enumerate(room.boxes.astype(np.float32)):
-        rows, cols = _box_window(K, cam_to_world, lo, hi, width, height)
-        if rows.start >= rows.stop or cols.start >= cols.stop:
-            continue
-        window_inv, window_positive = inv[:, rows, cols], positive[:, rows, cols]
-        near = far = near_face = None
-        for axis in range(3):
-            t_lo = (lo[axis] - o[axis]) * window_inv[axis]
-            t_hi = (hi[axis] - o[axis]) * window_inv[axis]
-            enter, leave = np.minimum(t_lo, t_hi), np.maximum(t_lo, t_hi)
-            # a ray travelling in +axis enters a box through its lo face (side 0)
-            enter_face = 6 + 6 * box + 2 * axis + ~window_positive[axis]
-            if near is None:
-                near, far, near_face = enter, leave, enter_face
-            else:
-                later = enter > near
-                near, near_face = (
-                    np.where(later, enter, near),
-                    np.where(later, enter_face, near_face),
-                )
-                far = np.minimum(far, leave)
-        hit = (near <= far) & (near > 1e-6) & (near < t[rows, cols])
-        t[rows, cols] = np.where(hit, near, t[rows, cols])
-        face[rows, cols] = np.where(hit, near_face, face[rows, cols])
-    return t, face, rays
-
-
-def _box_window(
-    K: np.ndarray, cam_to_world: np.ndarray, lo: np.ndarray, hi: np.ndarray, width: int, height: int
-) -> tuple[slice, slice]:
-    """Pixel rows/cols a box can cover: its corners' projections, or all if any is behind."""
-    corners = np.array(np.meshgrid(*zip(lo, hi, strict=True), indexing="ij")).reshape(3, -1).T
-    camera = (corners - cam_to_world[:3, 3]) @ cam_to_world[:3, :3]
-    if np.any(camera[:, 2] < 1e-3):
-        return slice(0, height), slice(0, width)
-    pixels = camera @ K.T
-    pixels = pixels[:, :2] / pixels[:, 2:]
-    x0, y0 = np.floor(pixels.min(axis=0)).astype(int) - 1
-    x1, y1 = np.ceil(pixels.max(axis=0)).astype(int) + 1
-    return slice(max(y0, 0), min(y1, height)), slice(max(x0, 0), min(x1, width))
-
-
-def _face_axis(face: np.ndarray) -> np.ndarray:
-    return (face % 6) // 2
-
-
-def _sample_texture(room: Room, points: np.ndarray, face: np.ndarray) -> np.ndarray:
-    """Bilinear albedo [H, W, 3] float32 in [0, 1] of hit points [3, H, W] on faces [H, W]."""
-    axis = _face_axis(face)
-    origin = room.origin.T.astype(np.float32)[:, face]
-    u = np.where(axis == 0, points[1] - origin[1], points[0] - origin[0])
-    v = np.where(axis == 2, points[1] - origin[1], points[2] - origin[2])
-    tpm = np.float32(room.texels_per_metre)
-    # clamped inside the face's block so bilinear taps never read a neighbouring face
-    x = np.clip(u * tpm - np.float32(PIXEL_CENTER_OFFSET), 0, room.cols[face] - 1.001)
-    y = np.clip(v * tpm - np.float32(PIXEL_CENTER_OFFSET), 0, room.rows[face] - 1.001)
-    map_x = (x + room.col0[face]).astype(np.float32)
-    map_y = (y + room.row0[face]).astype(np.float32)
-    albedo = cv2.remap(room.atlas, map_x, map_y, cv2.INTER_LINEAR)
-    return albedo.astype(np.float32) * np.float32(1.0 / 255.0)
-
-
-def _rays(K: np.ndarray, cam_to_world: np.ndarray, width: int, height: int) -> np.ndarray:
-    """World directions [3, H, W] float32 through pixel centres, scaled so t is the z-depth."""
-    ys, xs = np.mgrid[0:height, 0:width].astype(np.float32) + np.float32(PIXEL_CENTER_OFFSET)
-    Kinv = np.linalg.inv(K).astype(np.float32)
-    camera = [Kinv[i, 0] * xs + Kinv[i, 1] * ys + Kinv[i, 2] for i in range(3)]
-    R = cam_to_world[:3, :3].astype(np.float32)
-    return np.stack(
-        [R[i, 0] * camera[0] + R[i, 1] * camera[1] + R[i, 2] * camera[2] for i in range(3)]
+    t, face, rays = _cast(
+        jnp.asarray(np.linalg.inv(K), jnp.float32),
+        jnp.asarray(cam_to_world[:3, :3], jnp.float32),
+        jnp.asarray(cam_to_world[:3, 3], jnp.float32),
+        jnp.asarray(room.size, jnp.float32),
+        jnp.asarray(room.boxes, jnp.float32),
+        width=width,
+        height=height,
     )
+    return np.asarray(t), np.asarray(face), np.asarray(rays)
 
 
-def _shade(room: Room, points: np.ndarray, face: np.ndarray, lights: np.ndarray) -> np.ndarray:
-    """Irradiance [H, W, 1]: ambient plus Lambertian point lights with a distance falloff."""
+def _surface(
+    room: Room,
+    t: np.ndarray,
+    face: np.ndarray,
+    rays: np.ndarray,
+    origin: np.ndarray,
+    lights: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Texture-atlas coordinates (x, y) [H, W] and irradiance [H, W] of the hit points.
+
+    NumPy rather than XLA: the per-face table look-ups are gathers, which XLA's CPU backend
+    runs several times slower than NumPy's fancy indexing.
+    """
+    points = origin.astype(np.float32)[:, None, None] + t * rays
+    axis = (face % 6) // 2
+    corner = room.origin.T.astype(np.float32)[:, face]
+    u = np.where(axis == 0, points[1] - corner[1], points[0] - corner[0])
+    v = np.where(axis == 2, points[1] - corner[1], points[2] - corner[2])
+    tpm = np.float32(room.texels_per_metre)
+    half = np.float32(PIXEL_CENTER_OFFSET)
+    # clamped inside the face's block so bilinear taps never read a neighbouring face
+    x = np.clip(u * tpm - half, 0, room.cols[face] - 1.001) + room.col0[face]
+    y = np.clip(v * tpm - half, 0, room.rows[face] - 1.001) + room.row0[face]
     normal = room.normal.T.astype(np.float32)[:, face]
-    irradiance = np.full(points.shape[1:], _AMBIENT, np.float32)
+    irradiance = np.full(t.shape, _AMBIENT, np.float32)
     for position, intensity in zip(_LIGHTS.astype(np.float32), lights, strict=True):
         to_light = position[:, None, None] - points
         distance = np.sqrt(to_light[0] ** 2 + to_light[1] ** 2 + to_light[2] ** 2)
         facing = normal[0] * to_light[0] + normal[1] * to_light[1] + normal[2] * to_light[2]
         cosine = np.maximum(facing / distance, 0.0)
         irradiance += np.float32(intensity) * cosine / (1.0 + (distance / _LIGHT_FALLOFF_M) ** 2)
-    return irradiance[..., None]
+    return x.astype(np.float32), y.astype(np.float32), irradiance
+
+
+def _incidence(room: Room, face: np.ndarray, rays: np.ndarray) -> np.ndarray:
+    """|cos| [H, W] of the angle between each ray and the normal of the face it hits."""
+    normal = room.normal.T.astype(np.float32)[:, face]
+    facing = normal[0] * rays[0] + normal[1] * rays[1] + normal[2] * rays[2]
+    return np.abs(facing) / np.sqrt(rays[0] ** 2 + rays[1] ** 2 + rays[2] ** 2)
 
 
 def _look_rotation(yaw: float, pitch: float, roll: float) -> np.ndarray:
@@ -438,10 +428,11 @@ def render_frame(
     K_color = camera_intrinsics((width, height), COLOR_FOCAL)
     origin = pose[:3, 3]
     t, face, rays = cast_rays(room, K_color, pose, width, height)
-    points = origin.astype(np.float32)[:, None, None] + t * rays
-    color = _sample_texture(room, points, face) * _shade(room, points, face, lights)
-    color *= np.float32(255.0 * exposure)
-    previous = shutter_pose[:3, :3].T @ (points[:, height // 2, width // 2] - shutter_pose[:3, 3])
+    x, y, irradiance = _surface(room, t, face, rays, origin, lights)
+    albedo = cv2.remap(room.atlas, x, y, cv2.INTER_LINEAR)
+    color = albedo.astype(np.float32) * (irradiance * np.float32(exposure))[..., None]
+    centre = origin + t[height // 2, width // 2] * rays[:, height // 2, width // 2]
+    previous = shutter_pose[:3, :3].T @ (centre - shutter_pose[:3, 3])
     previous_pixel = (K_color @ (previous / previous[2]))[:2]
     current_pixel = np.array([width / 2, height / 2])
     color = _motion_blur(color, current_pixel - previous_pixel)
@@ -451,8 +442,7 @@ def render_frame(
 
     K_depth = camera_intrinsics((width, height), DEPTH_FOCAL)
     z, depth_face, directions = cast_rays(room, K_depth, pose, width, height)
-    normal = room.normal.T.astype(np.float32)[:, depth_face]
-    cosine = np.abs(np.sum(normal * directions, axis=0)) / np.sqrt(np.sum(directions**2, axis=0))
+    cosine = _incidence(room, depth_face, directions)
     noise = rng.standard_normal(size=z.shape, dtype=np.float32)
     z = z + noise * np.float32(config.depth_noise_std_m) * z**2
     depth_mm = np.clip(np.round(z * 1000.0), 1, 65534).astype(np.uint16)

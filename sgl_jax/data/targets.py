@@ -8,6 +8,7 @@ trace: jit/vmap-able).
 
 from __future__ import annotations
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -25,6 +26,9 @@ def scene_coordinates(depth, K, cam_to_world):
     depth [H, W] metres (0 = invalid) in the camera of ``K`` [3, 3]; cam_to_world [4, 4].
     Each pixel is back-projected through its centre (x + 0.5, y + 0.5).
     """
+    chex.assert_rank(depth, 2)
+    chex.assert_shape(K, (3, 3))
+    chex.assert_shape(cam_to_world, (4, 4))
     xp = _xp(depth, K, cam_to_world)
     height, width = depth.shape
     ys, xs = xp.meshgrid(xp.arange(height), xp.arange(width), indexing="ij")
