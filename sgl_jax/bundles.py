@@ -38,6 +38,7 @@ CACHE_VERSION = 1
 # Settings that change the cached matches (the rest of BundleConfig acts at batch time).
 MATCH_FIELDS = (
     "sift_features",
+    "sift_contrast_threshold",
     "ratio",
     "fundamental_threshold_px",
     "fundamental_confidence",
@@ -109,9 +110,10 @@ def sift_features(image: np.ndarray, config: BundleConfig) -> tuple[np.ndarray, 
             f"image must be [H, W, 3] or [H, W] uint8, got {image.shape} {image.dtype}"
         )
     gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
-    keypoints, descriptors = cv2.SIFT_create(nfeatures=config.sift_features).detectAndCompute(
-        gray, None
+    sift = cv2.SIFT_create(
+        nfeatures=config.sift_features, contrastThreshold=config.sift_contrast_threshold
     )
+    keypoints, descriptors = sift.detectAndCompute(gray, None)
     if descriptors is None:
         return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32)
     pixels = np.array([kp.pt for kp in keypoints], np.float32) + geometry.PIXEL_CENTER_OFFSET
