@@ -1,6 +1,10 @@
 """Synthetic scene: ray casting, trajectories, determinism, and read-back by the 7-Scenes loader."""
 
 import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -119,3 +123,51 @@ def test_deterministic_for_a_seed(tmp_path, tiny_scene):
     make_scene(other, dataclasses.replace(TINY, test_frames=1), seed=2, progress=False)
     first = "seq-01/frame-000000.color.png"
     assert (other / first).read_bytes() != (tiny_scene / first).read_bytes()
+
+
+def test_command_line_tools_write_and_check_a_scene(tmp_path):
+    repo = Path(__file__).resolve().parents[1]
+    out = tmp_path / "synthetic" / "room"
+    subprocess.run(
+        [sys.executable, repo / "bin/make-scene", out, "--train-frames", "3", "--test-frames", "2"],
+        check=True,
+        capture_output=True,
+    )
+    report_path = tmp_path / "report.json"
+    subprocess.run(
+        [
+            sys.executable,
+            repo / "bin/check-data",
+            "--scene",
+            "room",
+            "--data-root",
+            tmp_path,
+            "--json",
+            report_path,
+        ],
+        check=True,
+        capture_output=True,
+    )
+    report = json.loads(report_path.read_text())
+    assert set(report) == {
+        "layout",
+        "train_frames",
+        "test_frames",
+        "image_size",
+        "K",
+        "valid_depth_fraction",
+        "scene_bounds",
+        "cross_view_depth_error_cm",
+        "bad_frames",
+    }
+    assert (report["train_frames"], report["test_frames"], report["image_size"]) == (
+        9,
+        2,
+        [160, 120],
+    )
+    missing = subprocess.run(
+        [sys.executable, repo / "bin/check-data", "--scene", "nope", "--data-root", tmp_path],
+        capture_output=True,
+        text=True,
+    )
+    assert missing.returncode == 1 and str(tmp_path / "nope") in missing.stderr
