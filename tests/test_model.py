@@ -1,0 +1,154 @@
+"""The SGL network: parameter count vs the paper's table, shapes, dtypes, variants, BReLU-1."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sgl_jax.config import ModelConfig
+from sgl_jax.model import apply, brelu1, init_params, param_count, sinusoidal_position_encoding
+
+TINY = ModelConfig(width=0.125)
+
+
+@pytest.fixture(scope="module")
+def tiny_params():
+    return init_params(jax.random.PRNGKey(0), TINY)
+
+
+def _table_layers(width: float = 1.0, spatial_layers: int = 4):
+    """(k, c_in, c_out) of every conv, transcribed from the paper's architecture table."""
+
+    def w(c):
+        return max(8, int(round(c * width / 8.0)) * 8)
+
+    return (
+        # R1
+        [(3, 3, w(32)), (3, w(32), w(64)), (3, w(64), w(128)), (3, w(128), w(256))]
+        # R2
+        + [(3, w(256), w(256)), (1, w(256), w(256)), (3, w(256), w(256))]
+        # R3 and its 1x1 projection shortcut from R2
+        + [(3, w(256), w(512)), (1, w(512), w(512)), (3, w(512), w(512)), (3, w(512), w(512))]
+        + [(1, w(256), w(512))]
+        # Spatial block
+        + [(1, w(512), w(512))] * spatial_layers
+        # Confidence block
+        + [(3, 3, w(32)), (3, w(32), w(64)), (3, w(64), w(128)), (3, w(128), w(256))]
+        # Refinement block (64 channels = 8x8 patch pixels, never scaled)
+        + [(1, w(256), w(128)), (1, w(128), 64)]
+        # Fusion (S1): concat(spatial 512, confidence block 256)
+        + [(1, w(512) + w(256), w(512)), (1, w(512), w(512)), (3, w(512), 3)]
+    )
+
+
+def _count(layers):
+    return sum(k * k * c_in * c_out + c_out for k, c_in, c_out in layers)
+
+
+def _abstract_count(config):
+    shapes = jax.eval_shape(lambda key: init_params(key, config), jax.random.PRNGKey(0))
+    return param_count(shapes)
+
+
+@pytest.mark.parametrize("spatial_layers", [2, 4, 6])
+def test_paper_parameter_count_matches_table(spatial_layers):
+    config = ModelConfig(width=1.0, spatial_layers=spatial_layers)
+    assert _abstract_count(config) == _count(_table_layers(1.0, spatial_layers))
+
+
+def test_paper_default_count_value():
+    # The paper-size default (S = 4) written out once, so a table slip shows up as a number.
+    assert _count(_table_layers()) == 10_078_787
+    assert _abstract_count(ModelConfig()) == 10_078_787
+
+
+@pytest.mark.parametrize("width", [0.125, 0.25, 0.5])
+def test_width_scaling(width):
+    assert _abstract_count(ModelConfig(width=width)) == _count(_table_layers(width))
+
+
+@pytest.mark.parametrize("size", [(32, 48), (16, 16), (40, 24)])
+def test_output_shapes_and_ranges(tiny_params, size):
+    h, w = size
+    params = tiny_params.replace(scene_center=jnp.array([1.0, -2.0, 3.0]))
+    images = jax.random.randint(jax.random.PRNGKey(1), (2, h, w, 3), 0, 256).astype(jnp.uint8)
+    coords, conf = jax.jit(apply)(params, images)
+    assert coords.shape == (2, h // 8, w // 8, 3) and coords.dtype == jnp.float32
+    assert conf.shape == (2, h // 8, w // 8, 64) and conf.dtype == jnp.float32
+    assert float(conf.min()) >= 0.0 and float(conf.max()) < 1.0
+    # Small final conv: the untrained net predicts (nearly) the scene centre ...
+    np.testing.assert_allclose(coords, np.broadcast_to([1.0, -2.0, 3.0], coords.shape), atol=0.5)
+    # ... and a confidence around the initial bias.
+    assert 0.3 < float(conf.mean()) < 0.7
+
+
+def test_uint8_and_float_inputs_agree(tiny_params):
+    params = tiny_params
+    images = jax.random.randint(jax.random.PRNGKey(1), (1, 16, 24, 3), 0, 256).astype(jnp.uint8)
+    a = jax.jit(apply)(params, images)
+    b = jax.jit(apply)(params, images.astype(jnp.float32))
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+
+
+def test_bfloat16_compute_close_to_float32(tiny_params):
+    config = dataclasses.replace(TINY, dtype="bfloat16")
+    params32 = tiny_params
+    params16 = init_params(jax.random.PRNGKey(0), config)
+    leaves = jax.tree_util.tree_leaves(params16.variables)
+    assert all(leaf.dtype == jnp.float32 for leaf in leaves)
+    images = jax.random.randint(jax.random.PRNGKey(1), (1, 32, 48, 3), 0, 256).astype(jnp.uint8)
+    coords16, conf16 = jax.jit(apply)(params16, images)
+    coords32, conf32 = jax.jit(apply)(params32, images)
+    assert coords16.dtype == jnp.float32 and conf16.dtype == jnp.float32
+    assert float(conf16.max()) < 1.0
+    np.testing.assert_allclose(conf16, conf32, atol=0.05)
+    np.testing.assert_allclose(coords16, coords32, atol=0.05)
+
+
+@pytest.mark.parametrize("size", [(32, 48), (24, 16)])
+def test_transformer_variant(size):
+    config = dataclasses.replace(TINY, spatial_block="transformer", transformer_heads=4)
+    params = init_params(jax.random.PRNGKey(0), config)
+    h, w = size
+    images = jnp.full((2, h, w, 3), 128, jnp.uint8)
+    coords, conf = jax.jit(apply)(params, images)
+    assert coords.shape == (2, h // 8, w // 8, 3) and conf.shape == (2, h // 8, w // 8, 64)
+    assert bool(jnp.all(jnp.isfinite(coords)))
+
+
+def test_position_encoding_distinguishes_tokens():
+    pe = np.asarray(sinusoidal_position_encoding(3, 5, 16))
+    assert pe.shape == (15, 16)
+    # Token (row 1, col 2): rows in the first half, columns in the second half.
+    np.testing.assert_allclose(pe[1 * 5 + 2, 0], np.sin(1.0), rtol=1e-6)
+    np.testing.assert_allclose(pe[1 * 5 + 2, 8], np.sin(2.0), rtol=1e-6)
+    dists = np.linalg.norm(pe[:, None] - pe[None], axis=-1) + np.eye(15)
+    assert dists.min() > 1e-3
+
+
+def test_brelu1_clips_forward_and_leaks_gradient():
+    x = jnp.array([-1.0, 0.25, 0.75, 2.0])
+    np.testing.assert_allclose(brelu1(x, 0.01), [0.0, 0.25, 0.75, 1.0 - 1e-6])
+    grad = jax.grad(lambda v: jnp.sum(brelu1(v, 0.01) * jnp.array([1.0, 2.0, 3.0, 4.0])))(x)
+    np.testing.assert_allclose(grad, [0.01, 2.0, 3.0, 0.04], rtol=1e-6)
+
+
+def test_gradients_reach_every_weight(tiny_params):
+    params = tiny_params
+    images = jax.random.randint(jax.random.PRNGKey(1), (1, 16, 16, 3), 0, 256).astype(jnp.uint8)
+
+    def loss(variables):
+        coords, conf = apply(params.replace(variables=variables), images)
+        return jnp.sum(coords**2) + jnp.sum(conf)
+
+    grads = jax.jit(jax.grad(loss))(params.variables)
+    norms = [float(jnp.linalg.norm(g)) for g in jax.tree_util.tree_leaves(grads)]
+    assert all(n > 0 for n in norms)
+
+
+def test_bad_image_shape(tiny_params):
+    with pytest.raises(ValueError, match="multiples of 8"):
+        apply(tiny_params, jnp.zeros((1, 20, 16, 3), jnp.uint8))
