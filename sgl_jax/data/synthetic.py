@@ -260,6 +260,40 @@ def cast_rays(
     return np.asarray(t), np.asarray(face), np.asarray(rays)
 
 
+def _face_normals(face) -> list:
+    """Normal components (3 arrays [H, W]) of face ids, from the id layout: room faces face
+    inwards (+ on the lo plane), box faces outwards (- on the lo plane). Kept as separate
+    planes: XLA's CPU backend fuses elementwise chains but not reductions over a stack."""
+    axis, side = (face % 6) // 2, face % 2
+    along = jnp.where(face < 6, 1 - 2 * side, 2 * side - 1).astype(jnp.float32)
+    return [jnp.where(axis == k, along, 0.0) for k in range(3)]
+
+
+@jax.jit
+def _shade(t, face, rays, origin, corner, block, tpm, lights):
+    """Atlas coordinates (x, y) [H, W] and irradiance [H, W] of the hit points.
+
+    ``corner`` [3, H, W]: the hit face's texel-(0, 0) world point; ``block`` [4, H, W]: its
+    atlas block (col0, row0, cols, rows); ``lights`` [L] intensities of ``_LIGHTS``.
+    """
+    points = [origin[k] + t * rays[k] for k in range(3)]
+    axis = (face % 6) // 2
+    u = jnp.where(axis == 0, points[1] - corner[1], points[0] - corner[0])
+    v = jnp.where(axis == 2, points[1] - corner[1], points[2] - corner[2])
+    # clamped inside the face's block so bilinear taps never read a neighbouring face
+    x = jnp.clip(u * tpm - PIXEL_CENTER_OFFSET, 0, block[2] - 1.001) + block[0]
+    y = jnp.clip(v * tpm - PIXEL_CENTER_OFFSET, 0, block[3] - 1.001) + block[1]
+    normal = _face_normals(face)
+    irradiance = jnp.full(t.shape, _AMBIENT, jnp.float32)
+    for index, position in enumerate(_LIGHTS.astype(np.float32)):
+        to_light = [position[k] - points[k] for k in range(3)]
+        distance = jnp.sqrt(to_light[0] ** 2 + to_light[1] ** 2 + to_light[2] ** 2)
+        facing = normal[0] * to_light[0] + normal[1] * to_light[1] + normal[2] * to_light[2]
+        cosine = jnp.maximum(facing / distance, 0.0)
+        irradiance += lights[index] * cosine / (1.0 + (distance / _LIGHT_FALLOFF_M) ** 2)
+    return x, y, irradiance
+
+
 def _surface(
     room: Room,
     t: np.ndarray,
@@ -268,37 +302,34 @@ def _surface(
     origin: np.ndarray,
     lights: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Texture-atlas coordinates (x, y) [H, W] and irradiance [H, W] of the hit points.
+    """Atlas coordinates (x, y) [H, W] float32 and irradiance [H, W] of the hit points.
 
-    NumPy rather than XLA: the per-face table look-ups are gathers, which XLA's CPU backend
-    runs several times slower than NumPy's fancy indexing.
+    The per-face look-ups run as one NumPy gather (XLA's CPU gathers are slow); the per-pixel
+    arithmetic runs fused in :func:`_shade`.
     """
-    points = origin.astype(np.float32)[:, None, None] + t * rays
-    axis = (face % 6) // 2
-    corner = room.origin.T.astype(np.float32)[:, face]
-    u = np.where(axis == 0, points[1] - corner[1], points[0] - corner[0])
-    v = np.where(axis == 2, points[1] - corner[1], points[2] - corner[2])
-    tpm = np.float32(room.texels_per_metre)
-    half = np.float32(PIXEL_CENTER_OFFSET)
-    # clamped inside the face's block so bilinear taps never read a neighbouring face
-    x = np.clip(u * tpm - half, 0, room.cols[face] - 1.001) + room.col0[face]
-    y = np.clip(v * tpm - half, 0, room.rows[face] - 1.001) + room.row0[face]
-    normal = room.normal.T.astype(np.float32)[:, face]
-    irradiance = np.full(t.shape, _AMBIENT, np.float32)
-    for position, intensity in zip(_LIGHTS.astype(np.float32), lights, strict=True):
-        to_light = position[:, None, None] - points
-        distance = np.sqrt(to_light[0] ** 2 + to_light[1] ** 2 + to_light[2] ** 2)
-        facing = normal[0] * to_light[0] + normal[1] * to_light[1] + normal[2] * to_light[2]
-        cosine = np.maximum(facing / distance, 0.0)
-        irradiance += np.float32(intensity) * cosine / (1.0 + (distance / _LIGHT_FALLOFF_M) ** 2)
-    return x.astype(np.float32), y.astype(np.float32), irradiance
+    table = np.concatenate(
+        [room.origin, np.stack([room.col0, room.row0, room.cols, room.rows], axis=1)], axis=1
+    ).astype(np.float32)
+    per_pixel = np.moveaxis(table[face], -1, 0)
+    x, y, irradiance = _shade(
+        t,
+        face,
+        rays,
+        origin.astype(np.float32),
+        per_pixel[:3],
+        per_pixel[3:],
+        np.float32(room.texels_per_metre),
+        np.asarray(lights, np.float32),
+    )
+    return np.asarray(x), np.asarray(y), np.asarray(irradiance)
 
 
-def _incidence(room: Room, face: np.ndarray, rays: np.ndarray) -> np.ndarray:
+@jax.jit
+def _incidence(face, rays):
     """|cos| [H, W] of the angle between each ray and the normal of the face it hits."""
-    normal = room.normal.T.astype(np.float32)[:, face]
+    normal = _face_normals(face)
     facing = normal[0] * rays[0] + normal[1] * rays[1] + normal[2] * rays[2]
-    return np.abs(facing) / np.sqrt(rays[0] ** 2 + rays[1] ** 2 + rays[2] ** 2)
+    return jnp.abs(facing) / jnp.sqrt(rays[0] ** 2 + rays[1] ** 2 + rays[2] ** 2)
 
 
 def _look_rotation(yaw: float, pitch: float, roll: float) -> np.ndarray:
@@ -442,7 +473,7 @@ def render_frame(
 
     K_depth = camera_intrinsics((width, height), DEPTH_FOCAL)
     z, depth_face, directions = cast_rays(room, K_depth, pose, width, height)
-    cosine = _incidence(room, depth_face, directions)
+    cosine = np.asarray(_incidence(depth_face, directions))
     noise = rng.standard_normal(size=z.shape, dtype=np.float32)
     z = z + noise * np.float32(config.depth_noise_std_m) * z**2
     depth_mm = np.clip(np.round(z * 1000.0), 1, 65534).astype(np.uint16)
