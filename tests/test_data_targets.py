@@ -5,10 +5,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_data_fixtures import write_seven_scenes
 
 from sgl_jax import geometry
 from sgl_jax.config import DataConfig
-from sgl_jax.data import augment_frame, patch_targets, scene_coordinates
+from sgl_jax.data import (
+    augment_frame,
+    mean_scene_coordinate,
+    open_scene,
+    patch_targets,
+    scene_coordinates,
+)
 from sgl_jax.data.augment import jitter_colors, sample_warp, warp_image
 
 
@@ -161,3 +168,21 @@ def test_colour_jitter_bounds():
     assert np.abs(after - before).mean() <= 0.5  # saturation keeps the luminance (up to clipping)
     chroma = np.linalg.norm(out - after[..., None]) / np.linalg.norm(image - before[..., None])
     assert 0.5 <= chroma <= 1.5 and abs(chroma - 1) > 1e-2
+
+
+def test_mean_scene_coordinate_matches_all_valid_points(tmp_path):
+    write_seven_scenes(tmp_path / "room", size=(32, 24), frames=2)
+    frames = open_scene("room", tmp_path).split("train")
+    points = []
+    for i in range(len(frames)):
+        frame = frames[i]
+        camera_rays = cv2.undistortPoints(
+            (np.stack(np.nonzero(frame.depth > 0)[::-1], 1) + 0.5)[:, None].astype(np.float64),
+            frame.K,
+            None,
+        )[:, 0]
+        z = frame.depth[frame.depth > 0][:, None]
+        camera = np.concatenate([camera_rays * z, z], 1)
+        points.append(camera @ frame.cam_to_world[:3, :3].T + frame.cam_to_world[:3, 3])
+    expected = np.concatenate(points).mean(axis=0)
+    np.testing.assert_allclose(mean_scene_coordinate(frames), expected, atol=1e-5)
