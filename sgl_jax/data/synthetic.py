@@ -75,6 +75,7 @@ _POOR_BOXES = (4,)
 _CEILING_FACE = 5  # room face id 2 * axis + side for z, hi side
 _LIGHTS = np.array([[1.2, 1.2, 2.4], [3.0, 2.5, 2.4]])
 _AMBIENT = 0.3
+_LIGHT_RANGE = (0.35, 0.65)  # per-sequence lamp intensities of the training sequences
 _LIGHT_FALLOFF_M = 3.0
 
 
@@ -505,9 +506,11 @@ def _frame_jobs(config: SyntheticSceneConfig, seed: int) -> list[dict]:
     jobs = []
     for sequence, (which, frames, path) in enumerate(_paths(config, seed), start=1):
         rng = np.random.default_rng([seed, 3, sequence])
-        lights = rng.uniform(0.35, 0.65, size=len(_LIGHTS))
+        lights = rng.uniform(*_LIGHT_RANGE, size=len(_LIGHTS))
         if which == "test":
-            lights[1] *= 0.4  # test sequences are shot with one lamp dimmed
+            # one lamp bright, the other dim: a lighting no training sequence had, but with
+            # each lamp inside the training range, so test images stay in distribution
+            lights = np.array([_LIGHT_RANGE[1] - 0.05, _LIGHT_RANGE[0]])
         exposure_phase, exposure_freq = rng.uniform(0, 2 * np.pi), rng.uniform(1, 2)
         for frame, s in enumerate(_times(frames)):
             exposure = 1.0 + config.exposure_variation * np.sin(
