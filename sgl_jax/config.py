@@ -72,6 +72,7 @@ class PnPConfig:
     confidence: float = 0.999
     refine: bool = True  # cv2.solvePnPRefineLM on the RANSAC inliers
     min_points: int = 6
+    ransac_method: str = "p3p"  # minimal solver in RANSAC: p3p, ap3p, sqpnp or epnp
 
 
 @dataclasses.dataclass(frozen=True)

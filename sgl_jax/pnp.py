@@ -1,0 +1,185 @@
+"""Camera pose from 2D-3D correspondences: OpenCV PnP + RANSAC on the host.
+
+Owns :class:`PnPResult`, :func:`solve_pnp_ransac_host` (NumPy in, NumPy out, never raises on
+bad correspondences) and :func:`solve_pnp_ransac`, its traced twin that reaches the host
+through ``jax.pure_callback`` (works under ``jax.jit`` and, one problem at a time, under
+``jax.vmap``). Steps: ``cv2.solvePnPRansac`` with the minimal solver named by
+``PnPConfig.ransac_method``, then ``cv2.solvePnPRefineLM`` on the RANSAC inliers, then the inlier
+mask recomputed from the refined pose (reprojection error below the threshold and in front of
+the camera) over all valid correspondences. Too few valid points, a degenerate set or an
+OpenCV failure gives ``success = False``, the identity pose and an empty inlier mask.
+Poses are world-to-camera (see :mod:`sgl_jax.geometry`); 2D points are pixel-centre
+coordinates, as :func:`sgl_jax.keypoints.select_keypoints` returns them.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import chex
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sgl_jax.config import PnPConfig
+
+RANSAC_METHODS = {
+    "p3p": cv2.SOLVEPNP_P3P,
+    "ap3p": cv2.SOLVEPNP_AP3P,
+    "sqpnp": cv2.SOLVEPNP_SQPNP,
+    "epnp": cv2.SOLVEPNP_EPNP,
+}
+
+
+class PnPResult(NamedTuple):
+    """A pose estimate; identity pose with ``success = False`` when PnP failed."""
+
+    R: jax.Array | np.ndarray  # [3, 3] world-to-camera rotation
+    t: jax.Array | np.ndarray  # [3] world-to-camera translation (metres)
+    cam_to_world: jax.Array | np.ndarray  # [4, 4]
+    inlier_mask: jax.Array | np.ndarray  # [N] bool
+    num_inliers: jax.Array | np.ndarray  # [] int32
+    success: jax.Array | np.ndarray  # [] bool
+
+
+def _failure(n: int, dtype=np.float64) -> PnPResult:
+    return PnPResult(
+        R=np.eye(3, dtype=dtype),
+        t=np.zeros(3, dtype),
+        cam_to_world=np.eye(4, dtype=dtype),
+        inlier_mask=np.zeros(n, bool),
+        num_inliers=np.int32(0),
+        success=np.bool_(False),
+    )
+
+
+def _reprojection_inliers(points3d, points2d, valid, K, rvec, tvec, threshold):
+    R, _ = cv2.Rodrigues(rvec)
+    cam = points3d @ R.T + tvec.reshape(1, 3)
+    in_front = cam[:, 2] > 1e-6
+    z = np.where(in_front, cam[:, 2], 1.0)
+    uv = (cam[:, :2] / z[:, None]) @ K[:2, :2].T + K[:2, 2]
+    error = np.linalg.norm(uv - points2d, axis=1)
+    return valid & in_front & (error < threshold)
+
+
+def solve_pnp_ransac_host(
+    points3d: np.ndarray,
+    points2d: np.ndarray,
+    mask: np.ndarray,
+    K: np.ndarray,
+    config: PnPConfig | None = None,
+) -> PnPResult:
+    """World-to-camera pose of ``points3d [N, 3]`` seen at ``points2d [N, 2]`` (pixels).
+
+    ``mask [N]`` bool selects the correspondences to use; ``K [3, 3]``. NumPy float64 out.
+    """
+    config = config or PnPConfig()
+    points3d = np.asarray(points3d, np.float64).reshape(-1, 3)
+    points2d = np.asarray(points2d, np.float64).reshape(-1, 2)
+    mask = np.asarray(mask, bool).reshape(-1)
+    K = np.asarray(K, np.float64).reshape(3, 3)
+    n = points3d.shape[0]
+    if points2d.shape[0] != n or mask.shape[0] != n:
+        raise ValueError(
+            f"points3d {points3d.shape}, points2d {points2d.shape} and mask {mask.shape} "
+            "must have the same length"
+        )
+    if config.ransac_method not in RANSAC_METHODS:
+        raise ValueError(
+            f"PnPConfig.ransac_method={config.ransac_method!r}; use one of {sorted(RANSAC_METHODS)}"
+        )
+    valid = mask & np.all(np.isfinite(points3d), 1) & np.all(np.isfinite(points2d), 1)
+    valid &= bool(np.all(np.isfinite(K)))
+    index = np.flatnonzero(valid)
+    if index.size < max(config.min_points, 4):
+        return _failure(n)
+    obj, img = points3d[index], points2d[index]
+    try:
+        ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+            obj,
+            img,
+            K,
+            None,
+            iterationsCount=config.iterations,
+            reprojectionError=config.inlier_threshold_px,
+            confidence=config.confidence,
+            flags=RANSAC_METHODS[config.ransac_method],
+        )
+        if not ok or inliers is None or len(inliers) < config.min_points:
+            return _failure(n)
+        if config.refine:
+            inl = inliers.reshape(-1)
+            rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
+    except cv2.error:
+        return _failure(n)
+    if not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
+        return _failure(n)
+    inlier_mask = _reprojection_inliers(
+        points3d, points2d, valid, K, rvec, tvec, config.inlier_threshold_px
+    )
+    num_inliers = int(inlier_mask.sum())
+    if num_inliers < config.min_points:
+        return _failure(n)
+    R, _ = cv2.Rodrigues(rvec)
+    t = tvec.reshape(3)
+    cam_to_world = np.eye(4)
+    cam_to_world[:3, :3] = R.T
+    cam_to_world[:3, 3] = -R.T @ t
+    return PnPResult(
+        R=R,
+        t=t,
+        cam_to_world=cam_to_world,
+        inlier_mask=inlier_mask,
+        num_inliers=np.int32(num_inliers),
+        success=np.bool_(True),
+    )
+
+
+def solve_pnp_ransac(
+    points3d: jax.Array,
+    points2d: jax.Array,
+    mask: jax.Array,
+    K: jax.Array,
+    config: PnPConfig | None = None,
+) -> PnPResult:
+    """:func:`solve_pnp_ransac_host` callable from traced code; float32 pose, fixed shapes.
+
+    ``points3d [N, 3]``, ``points2d [N, 2]``, ``mask [N]`` bool, ``K [3, 3]``; ``config`` is
+    static. Under ``jax.vmap`` the host solves the batch's problems one after another.
+    """
+    config = config or PnPConfig()
+    chex.assert_rank([points3d, points2d, mask, K], [2, 2, 1, 2])
+    chex.assert_shape(K, (3, 3))
+    n = points3d.shape[0]
+    chex.assert_shape([points3d, points2d, mask], [(n, 3), (n, 2), (n,)])
+
+    def host(p3, p2, m, k):
+        result = solve_pnp_ransac_host(p3, p2, m, k, config)
+        return PnPResult(
+            R=np.asarray(result.R, np.float32),
+            t=np.asarray(result.t, np.float32),
+            cam_to_world=np.asarray(result.cam_to_world, np.float32),
+            inlier_mask=np.asarray(result.inlier_mask, bool),
+            num_inliers=np.asarray(result.num_inliers, np.int32),
+            success=np.asarray(result.success, bool),
+        )
+
+    shapes = PnPResult(
+        R=jax.ShapeDtypeStruct((3, 3), jnp.float32),
+        t=jax.ShapeDtypeStruct((3,), jnp.float32),
+        cam_to_world=jax.ShapeDtypeStruct((4, 4), jnp.float32),
+        inlier_mask=jax.ShapeDtypeStruct((n,), jnp.bool_),
+        num_inliers=jax.ShapeDtypeStruct((), jnp.int32),
+        success=jax.ShapeDtypeStruct((), jnp.bool_),
+    )
+    return jax.pure_callback(
+        host,
+        shapes,
+        points3d.astype(jnp.float32),
+        points2d.astype(jnp.float32),
+        mask.astype(jnp.bool_),
+        K.astype(jnp.float32),
+        vmap_method="sequential",
+    )
