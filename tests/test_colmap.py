@@ -340,3 +340,39 @@ def test_missing_images_and_mixed_sizes(tmp_path):
     )
     with pytest.raises(DataError, match="share one size.*64x48.*80x60"):
         colmap.open_colmap_scene(tmp_path, Problems(skip=True), test_every=2)
+
+
+def test_pnp_recovers_colmap_poses_with_general_K(tmp_path):
+    """Distorted OPENCV observations (fx != fy, off-centre) undistorted to the frame's K: PnP
+    on the sparse targets gives back COLMAP's pose, on the host and traced under jit + vmap."""
+    import jax
+    import jax.numpy as jnp
+
+    from sgl_jax.config import PnPConfig
+    from sgl_jax.pnp import solve_pnp_ransac, solve_pnp_ransac_host
+
+    write_project(tmp_path, "bin")
+    splits = colmap.open_colmap_scene(tmp_path, Problems(skip=False), test_every=10)
+    frames = splits["train"]
+    config = PnPConfig(inlier_threshold_px=1.0)
+    picked = ("seq a/img_005", "seq a/img_003")  # cameras PINHOLE and OPENCV
+    batch = []
+    for name in picked:
+        frame = frames[frames.names.index(name)]
+        result = solve_pnp_ransac_host(
+            frame.sparse_points, frame.sparse_pixels, np.ones(len(frame.sparse_points), bool),
+            frame.K, config,
+        )  # fmt: skip
+        assert result.success and result.num_inliers == len(frame.sparse_points)
+        np.testing.assert_allclose(result.cam_to_world, frame.cam_to_world, atol=1e-5)
+        batch.append((frame.sparse_points[:20], frame.sparse_pixels[:20], frame.K))
+    points3d, points2d, K = (
+        jnp.asarray(np.stack(b), jnp.float32) for b in zip(*batch, strict=True)
+    )
+    mask = jnp.ones(points3d.shape[:2], bool)
+    solve = jax.jit(jax.vmap(lambda p, q, m, k: solve_pnp_ransac(p, q, m, k, config)))
+    traced = solve(points3d, points2d, mask, K)
+    assert bool(jnp.all(traced.success))
+    for i, name in enumerate(picked):
+        expected = frames.cam_to_world[frames.names.index(name)]
+        np.testing.assert_allclose(np.asarray(traced.cam_to_world[i]), expected, atol=1e-3)
