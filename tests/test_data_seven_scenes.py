@@ -9,7 +9,7 @@ import pytest
 from test_data_fixtures import write_seven_scenes
 
 from sgl_jax.data import DataError, check_scene, find_scene, open_scene
-from sgl_jax.data.check import cross_view_distances
+from sgl_jax.data.check import cross_view_distances, neighbour_pairs, sequence_of
 from sgl_jax.data.records import read_depth_mm, read_pose
 from sgl_jax.data.seven_scenes import camera_intrinsics, register_depth
 
@@ -239,3 +239,12 @@ def test_check_scene_on_real_stairs(shared_7scenes):
     assert 0.5 < report["valid_depth_fraction"] < 0.9
     lo, hi = np.array(report["scene_bounds"]["min"]), np.array(report["scene_bounds"]["max"])
     assert np.all(hi - lo > 0.5) and np.all(hi - lo < 20)
+
+
+def test_pairs_group_frames_by_sequence_across_naming_styles():
+    names = ["seq-01/frame-000000", "seq-01-frame-000001", "seq1/frame00001", "IMG_1.jpg"]
+    assert [sequence_of(n) for n in names] == ["seq-01", "seq-01", "seq1", "."]
+    names = [f"seq-0{s}/frame-{f:06d}" for s in (1, 2) for f in range(4)]
+    assert neighbour_pairs(names, gap=2, max_pairs=10) == [(0, 2), (1, 3), (4, 6), (5, 7)]
+    assert neighbour_pairs(names, gap=10, max_pairs=10) == [(0, 3), (4, 7)]
+    assert len(neighbour_pairs(names, gap=1, max_pairs=3)) == 3

@@ -7,7 +7,8 @@ consistency of depth + poses + intrinsics, and the bad frames.
 
 from __future__ import annotations
 
-from pathlib import Path
+import re
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 from tqdm import tqdm
@@ -39,13 +40,24 @@ def cross_view_distances(frame_a: Frame, frame_b: Frame) -> np.ndarray:
     return np.linalg.norm(world[seen] - points_b[y[seen], x[seen]], axis=1)
 
 
+_FRAME_SUFFIX = re.compile(r"^(.*?)[/_-]?frame[-_]?\d+$", re.IGNORECASE)
+
+
+def sequence_of(name: str) -> str:
+    """The sequence of a frame name: ``seq-01`` for ``seq-01/frame-000000`` (7-Scenes) and
+    ``seq-01-frame-000000`` (DSAC*/ACE), ``seq1`` for ``seq1/frame00001`` (Cambridge); else the
+    name's folder (all of a flat folder is one sequence)."""
+    match = _FRAME_SUFFIX.match(name)
+    return match.group(1) if match else str(PurePosixPath(name).parent)
+
+
 def neighbour_pairs(names: list[str], gap: int, max_pairs: int) -> list[tuple[int, int]]:
     """Pairs (i, j) of frames ``gap`` apart in one sequence (less in short sequences), at most
     ``max_pairs``, evenly spread. Adjacent 30 Hz frames barely move, which hides intrinsics or
     registration errors; a third of a second apart they show."""
     sequences: dict[str, list[int]] = {}
     for index, frame_name in enumerate(names):
-        sequences.setdefault(frame_name.split("/")[0], []).append(index)
+        sequences.setdefault(sequence_of(frame_name), []).append(index)
     pairs = []
     for members in sequences.values():
         step = min(gap, len(members) - 1)

@@ -2,7 +2,9 @@
 
 The data root is the ``data_root`` argument, else ``$SGL_DATA``, else ``./data``; a scene NAME
 resolves to ``<root>/NAME`` or ``<root>/<dataset>/NAME`` (any sub-folder of the root). The
-layout is detected from the files present (7-Scenes split files, Cambridge list files).
+layout is detected from the files present: 7-Scenes split files, Cambridge list files, the
+DSAC*/ACE ``train|test/{rgb,poses}`` folders (``dsac_layout``), or a COLMAP project
+(``images/`` + ``sparse/0``; ``colmap``).
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ import os
 from pathlib import Path
 
 from sgl_jax.config import DataConfig
-from sgl_jax.data import cambridge, seven_scenes
+from sgl_jax.data import cambridge, colmap, dsac_layout, seven_scenes
 from sgl_jax.data.records import Problems, Scene
 
 DATA_ENV = "SGL_DATA"
@@ -53,16 +55,22 @@ def find_scene(name: str, root: str | Path | None = None) -> Path:
 
 
 def detect_layout(folder: Path) -> str:
-    """``"7scenes"`` or ``"cambridge"`` from the files in ``folder``; ValueError otherwise."""
+    """``"7scenes"``, ``"cambridge"``, ``"dsac"`` (DSAC*/ACE train/test folders) or
+    ``"colmap"`` (a COLMAP project) from the files in ``folder``; ValueError otherwise."""
     if seven_scenes.is_seven_scenes(folder):
         return "7scenes"
     if cambridge.is_cambridge(folder):
         return "cambridge"
+    if dsac_layout.is_dsac_layout(folder):
+        return "dsac"
+    if colmap.is_colmap_scene(folder):
+        return "colmap"
     expected_7scenes = ", ".join(seven_scenes.SPLIT_FILES.values())
     expected_cambridge = ", ".join(cambridge.LIST_FILES.values())
     raise ValueError(
-        f"{folder}: unknown layout; expected 7-Scenes ({expected_7scenes}) or Cambridge "
-        f"({expected_cambridge})"
+        f"{folder}: unknown layout; expected 7-Scenes ({expected_7scenes}), Cambridge "
+        f"({expected_cambridge}), DSAC*/ACE (train/rgb + train/poses) or a COLMAP project "
+        "(images/ + sparse/0)"
     )
 
 
@@ -80,7 +88,8 @@ def open_scene(
 
     ``config`` supplies defaults (``skip_bad_frames``, ``cambridge_short_side``); explicit
     options override it. ``depth_dir``: 7-Scenes depth already rendered in the colour camera.
-    ``short_side``: Cambridge images are rescaled to this short side (K scaled to match).
+    ``short_side``: Cambridge images are rescaled to this short side (K scaled to match;
+    default ``config.cambridge_short_side``); COLMAP projects too (default: as stored).
     ``sparse``: Cambridge frames carry the SfM points they see.
     """
     config = DataConfig() if config is None else config
@@ -88,15 +97,19 @@ def open_scene(
     folder = find_scene(name, data_root)
     layout = detect_layout(folder)
     problems = Problems(skip)
+    if depth_dir is not None and layout != "7scenes":
+        raise ValueError(f"depth_dir applies to 7-Scenes scenes only; {folder} is {layout}")
     if layout == "7scenes":
         splits = seven_scenes.open_seven_scenes(folder, problems, depth_dir=depth_dir)
-    else:
-        if depth_dir is not None:
-            raise ValueError("depth_dir applies to 7-Scenes scenes only")
+    elif layout == "cambridge":
         splits = cambridge.open_cambridge(
             folder,
             problems,
             short_side=config.cambridge_short_side if short_side is None else short_side,
             sparse=sparse,
         )
+    elif layout == "dsac":
+        splits = dsac_layout.open_dsac_layout(folder, problems)
+    else:
+        splits = colmap.open_colmap_scene(folder, problems, short_side=short_side)
     return Scene(name=name, root=folder, layout=layout, splits=splits, bad_frames=problems.found)
