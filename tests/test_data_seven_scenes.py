@@ -200,6 +200,9 @@ def test_malformed_split_line_names_file_and_line(tmp_path):
 def test_discovery_via_dataset_folder_env_and_missing_message(tmp_path, monkeypatch):
     write_seven_scenes(tmp_path / "7scenes" / "chess", frames=1)
     assert find_scene("chess", tmp_path) == tmp_path / "7scenes" / "chess"
+    assert (
+        find_scene(str(tmp_path / "7scenes" / "chess"), "elsewhere") == tmp_path / "7scenes/chess"
+    )
     monkeypatch.setenv("SGL_DATA", str(tmp_path))
     assert open_scene("chess").root == tmp_path / "7scenes" / "chess"
     with pytest.raises(FileNotFoundError) as info:

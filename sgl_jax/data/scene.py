@@ -33,14 +33,15 @@ def data_root(data_root: str | Path | None = None) -> Path:
 
 
 def find_scene(name: str, root: str | Path | None = None) -> Path:
-    """Folder of scene ``name``: ``<root>/name`` or ``<root>/<dataset>/name``.
+    """Folder of scene ``name``: ``<root>/name`` or ``<root>/<dataset>/name`` (or ``name``
+    itself when it is a path with a folder part, e.g. ``data/synthetic/room``).
 
     Raises FileNotFoundError listing what was looked for and where to get the data.
     """
     base = data_root(root)
     direct = Path(name)
-    if direct.is_absolute() and direct.is_dir():
-        return direct
+    if (direct.is_absolute() or len(direct.parts) > 1) and direct.is_dir():
+        return direct  # a path to the scene folder itself
     candidates = [base / name]
     if base.is_dir():
         candidates += sorted(child / name for child in base.iterdir() if child.is_dir())
