@@ -13,8 +13,8 @@ from test_colmap import write_project  # tests/ is on sys.path under pytest
 
 from sgl_jax import geometry
 from sgl_jax.data import dsac_layout
+from sgl_jax.data.check import check_scene
 from sgl_jax.data.records import DataError, Problems
-from sgl_jax.data.scene import detect_layout
 from sgl_jax.data.seven_scenes import open_seven_scenes
 from sgl_jax.data.synthetic import SyntheticSceneConfig, make_scene
 
@@ -155,21 +155,26 @@ def test_general_K_scene_gives_exactly_reprojecting_patch_targets(tmp_path):
         np.testing.assert_allclose(cam[:, 2], frame.depth[rows, cols], rtol=1e-5)
 
 
-def run_check_data(scene: str, data_root: Path) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, str(REPO / "bin" / "check-data"), "--scene", scene,
-         "--data-root", str(data_root)],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
-
-
-def require_detected(folder: Path, result: subprocess.CompletedProcess) -> None:
-    """Until open_scene knows the layout, check-data must fail with 'unknown layout'."""
-    try:
-        detect_layout(folder)
-    except ValueError:
-        assert result.returncode == 1 and "unknown layout" in result.stderr, result.stderr
-        pytest.xfail(f"open_scene does not detect {folder.name}'s layout yet (lead to wire)")
+def run_check_data(scenes: list[str], data_root: Path) -> dict[str, tuple[int, str, str]]:
+    """(returncode, stdout, stderr) of ``bin/check-data`` per scene, run concurrently."""
+    running = {
+        scene: subprocess.Popen(
+            [
+                sys.executable,
+                str(REPO / "bin" / "check-data"),
+                "--scene",
+                scene,
+                "--data-root",
+                str(data_root),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )  # fmt: skip
+        for scene in scenes
+    }
+    outputs = {scene: process.communicate(timeout=120) for scene, process in running.items()}
+    return {scene: (running[scene].returncode, *outputs[scene]) for scene in scenes}
 
 
 def test_scenes_in_each_layout_pass_check_data(tmp_path):
@@ -188,13 +193,12 @@ def test_scenes_in_each_layout_pass_check_data(tmp_path):
                 data / "room_dsac", which, name, f.cam_to_world, f.K, image=f.image, depth_m=f.depth
             )
     write_project(data / "colmap_project", "txt")
-    results = {name: run_check_data(name, data) for name in ("room", "room_dsac", "colmap_project")}
-    assert results["room"].returncode == 0, results["room"].stderr
-    original = json.loads(results["room"].stdout)
+    results = run_check_data(["room_dsac", "colmap_project"], data)
+    original = check_scene("room", data, progress=False)  # the reference, in-process
     for name, layout in (("room_dsac", "dsac"), ("colmap_project", "colmap")):
-        require_detected(data / name, results[name])
-        assert results[name].returncode == 0, results[name].stderr
-        report = json.loads(results[name].stdout)
+        returncode, stdout, stderr = results[name]
+        assert returncode == 0, stderr
+        report = json.loads(stdout)
         assert report["layout"] == layout and report["bad_frames"] == []
         if name == "room_dsac":
             for key in ("train_frames", "test_frames", "image_size", "K"):
