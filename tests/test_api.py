@@ -115,3 +115,26 @@ def test_load_round_trip(tmp_path, params):
     loaded = sgl_jax.load(tmp_path)  # a directory holding params/ is accepted too
     assert isinstance(loaded, sgl_jax.SGLParams) and loaded.config == params.config
     np.testing.assert_array_equal(loaded.scene_center, params.scene_center)
+
+
+def test_localize_recovers_pose_from_exact_maps():
+    """Maps built from a known pose: pixel-centre keypoints + PnP must give the pose back."""
+    rng = np.random.default_rng(5)
+    h, w = 6, 8
+    channel = rng.integers(0, 64, (h, w))
+    conf = rng.uniform(0.0, 0.2, (h, w, 64)).astype(np.float32)
+    np.put_along_axis(conf, channel[..., None], rng.uniform(0.5, 0.9, (h, w, 1)), axis=-1)
+    vs, us = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    pixels = np.stack([8 * us + channel % 8, 8 * vs + channel // 8], -1) + 0.5
+    depth = rng.uniform(2.0, 4.0, (h, w))
+    cam = np.concatenate([(pixels - K[:2, 2]) / np.diag(K)[:2], np.ones((h, w, 1))], -1)
+    cam *= depth[..., None]
+    angle = 0.3
+    R = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]])
+    t = np.array([0.2, -0.1, 0.5])
+    coords = ((cam - t) @ R).astype(np.float32)  # R^T (x_cam - t)
+    out = jax.jit(lambda c, f: sgl_jax.api.localize(c, f, jnp.asarray(K), 0.0))(coords, conf)
+    assert bool(out.success) and int(out.num_inliers) == h * w
+    np.testing.assert_allclose(out.R, R, atol=1e-4)
+    np.testing.assert_allclose(out.t, t, atol=1e-4)
+    np.testing.assert_allclose(out.pixels, pixels.reshape(-1, 2))
