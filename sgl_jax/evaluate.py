@@ -13,7 +13,7 @@ Public API (``bin/eval`` and the end of ``bin/train`` call these)::
                    config: Config | None = None, *, alpha: float | None = None,
                    batch_size: int | None = None, skip_bad_frames: bool = False,
                    name: str | None = None, progress: bool = True) -> dict
-        {"scene": str, "alpha": float, "summary": {frames, median_translation_cm,
+        {"scene": str, "alpha": float, "batch_size": int, "summary": {frames, median_translation_cm,
          median_rotation_deg, within_5cm_5deg, within_2cm_2deg, within_10cm_10deg, failures,
          frames_per_second}, "frames": [per-frame dict], "skipped": [{"index", "name",
          "error"}]}
@@ -56,12 +56,10 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
+from sgl_jax import api, checkpoint, keypoints, metrics, model, pnp
 from sgl_jax import config as config_lib
-from sgl_jax import keypoints, metrics, model, pnp
 from sgl_jax.config import Config
 from sgl_jax.model import SGLParams
-
-PATCH = 8
 
 
 class EvaluationError(RuntimeError):
@@ -118,26 +116,27 @@ def _frame_name(frames: Sequence, index: int) -> str:
 def _batches(
     frames: Sequence,
     batch_size: int,
+    patch_size: int,
     skip_bad_frames: bool,
     skipped: list[dict],
 ) -> Iterator[_Batch]:
     """Fixed-size batches of frames; bad frames raise or (``skip_bad_frames``) are recorded.
 
-    Images are cropped at the bottom/right to multiples of 8 (K unchanged, see DESIGN.md);
-    every image must then have the first good frame's size, since a batch has one shape.
+    Images are cropped at the bottom/right to whole patches (``api.crop_to_patches``, K
+    unchanged); every image must then have the first good frame's size (one batch, one shape).
     """
     shape = None
-    pending: list[tuple[int, Any]] = []
+    pending: list[tuple[int, Any, np.ndarray]] = []
 
-    def pack(items: list[tuple[int, Any]]) -> _Batch:
+    def pack(items: list[tuple[int, Any, np.ndarray]]) -> _Batch:
         images = np.zeros((batch_size, *shape), dtype=np.uint8)
         K = np.tile(np.eye(3), (batch_size, 1, 1))
         gt = np.tile(np.eye(4), (batch_size, 1, 1))
-        for row, (_, frame) in enumerate(items):
-            images[row] = frame.image[: shape[0], : shape[1]]
-            K[row] = frame.K
-            gt[row] = frame.cam_to_world
-        return _Batch(images, K, gt, [i for i, _ in items], [f.name for _, f in items], len(items))
+        for row, (_, frame, image) in enumerate(items):
+            images[row], K[row], gt[row] = image, frame.K, frame.cam_to_world
+        return _Batch(
+            images, K, gt, [i for i, _, _ in items], [f.name for _, f, _ in items], len(items)
+        )
 
     for index in range(len(frames)):
         try:
@@ -145,14 +144,14 @@ def _batches(
             image = np.asarray(frame.image)
             if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
                 raise ValueError(f"image must be [H, W, 3] uint8, got {image.shape} {image.dtype}")
-            cropped = (image.shape[0] // PATCH * PATCH, image.shape[1] // PATCH * PATCH, 3)
-            if min(cropped[:2]) == 0:
-                raise ValueError(f"image {image.shape[:2]} is smaller than one 8x8 patch")
+            image = api.crop_to_patches(image, patch_size)
+            if min(image.shape[:2]) == 0:
+                raise ValueError(f"image {frame.image.shape[:2]} is smaller than one patch")
             if shape is None:
-                shape = cropped
-            elif cropped != shape:
+                shape = image.shape
+            elif image.shape != shape:
                 raise ValueError(
-                    f"image size {image.shape[:2]} differs from the first test image's "
+                    f"image size {frame.image.shape[:2]} differs from the first test image's "
                     f"(cropped to {shape[:2]}); one scene must have one image size"
                 )
         except Exception as error:  # noqa: BLE001 - every load failure is reported by name
@@ -164,7 +163,7 @@ def _batches(
                 ) from error
             skipped.append({"index": index, "name": name, "error": str(error)})
             continue
-        pending.append((index, frame))
+        pending.append((index, frame, image))
         if len(pending) == batch_size:
             yield pack(pending)
             pending = []
@@ -213,26 +212,31 @@ def _prefetch(iterator: Iterator, depth: int) -> Iterator:
         thread.join(timeout=5.0)
 
 
+def _batch_size(batch_size: int | None, config: Config) -> int:
+    batch_size = int(batch_size or config.eval.batch_size)
+    if batch_size < 1:
+        raise ValueError(f"batch size must be >= 1, got {batch_size}")
+    return batch_size
+
+
 def _run(
     params: SGLParams,
     scene_or_frames: Any,
     alphas: Sequence[float],
     config: Config,
-    batch_size: int | None,
+    batch_size: int,
     skip_bad_frames: bool,
     progress: bool,
 ) -> tuple[list[list[dict]], list[dict], float]:
     """Per-alpha per-frame records, skipped frames and the timed wall-clock seconds."""
     frames = _frames_of(scene_or_frames)
-    batch_size = int(batch_size or config.eval.batch_size)
-    if batch_size < 1:
-        raise ValueError(f"batch size must be >= 1, got {batch_size}")
     alpha_array = jnp.asarray(np.asarray(alphas, dtype=np.float32))
     chex.assert_rank(alpha_array, 1)
     records: list[list[dict]] = [[] for _ in alphas]
     skipped: list[dict] = []
     batches = _prefetch(
-        _batches(frames, batch_size, skip_bad_frames, skipped), config.eval.prefetch
+        _batches(frames, batch_size, params.config.patch_size, skip_bad_frames, skipped),
+        config.eval.prefetch,
     )
     bar = tqdm(total=len(frames), desc="evaluate", unit="frame", disable=not progress)
     start = None
@@ -297,6 +301,7 @@ def _result(
     skipped: list[dict],
     elapsed: float,
     config: Config,
+    batch_size: int,
 ) -> dict:
     summary = metrics.summarize(
         [r["translation_error_cm"] for r in records],
@@ -308,6 +313,7 @@ def _result(
     return {
         "scene": name,
         "alpha": float(alpha),
+        "batch_size": batch_size,
         "summary": summary,
         "frames": records,
         "skipped": skipped,
@@ -337,10 +343,12 @@ def evaluate_scene(
     """
     config = config or Config()
     alpha = config.selection.alpha if alpha is None else float(alpha)
+    batch_size = _batch_size(batch_size, config)
     records, skipped, elapsed = _run(
         params, scene_or_frames, [alpha], config, batch_size, skip_bad_frames, progress
     )
-    return _result(_scene_name(scene_or_frames, name), alpha, records[0], skipped, elapsed, config)
+    scene = _scene_name(scene_or_frames, name)
+    return _result(scene, alpha, records[0], skipped, elapsed, config, batch_size)
 
 
 def sweep_alpha(
@@ -363,6 +371,7 @@ def sweep_alpha(
     alphas = [float(a) for a in alphas]
     if not alphas:
         raise ValueError("alpha sweep needs at least one alpha")
+    batch_size = _batch_size(batch_size, config)
     records, skipped, elapsed = _run(
         params, scene_or_frames, alphas, config, batch_size, skip_bad_frames, progress
     )
@@ -371,7 +380,7 @@ def sweep_alpha(
         "scene": scene,
         "alphas": alphas,
         "results": [
-            _result(scene, a, per_frame, skipped, elapsed, config)
+            _result(scene, a, per_frame, skipped, elapsed, config, batch_size)
             for a, per_frame in zip(alphas, records, strict=True)
         ],
     }
@@ -445,7 +454,29 @@ def load_results(path: str | Path) -> list[dict]:
     return results
 
 
-RUN_CONFIG_FILE = "config.json"  # the training run's Config, written by bin/train
+RUN_CONFIG_FILE = "config.json"  # a run Config beside a params directory (optional)
+
+
+def _run_config_data(params_dir: Path, workdir: Path) -> tuple[dict | None, Path | None]:
+    """The run's Config dict and its file: the checkpoint's ``config`` item, else
+    ``<workdir>/config.json``; (None, None) when neither exists."""
+    item = params_dir.parent / checkpoint.CONFIG_ITEM
+    candidates = (
+        sorted(item.iterdir())
+        if params_dir.name == checkpoint.PARAMS_ITEM and item.is_dir()
+        else []
+    )
+    candidates.append(workdir / RUN_CONFIG_FILE)
+    for candidate in candidates:
+        if not candidate.is_file():
+            continue
+        try:
+            data = json.loads(candidate.read_text())
+        except (UnicodeDecodeError, json.JSONDecodeError) as error:
+            raise EvaluationError(f"{candidate} is not a valid run config: {error}") from error
+        if isinstance(data, dict) and isinstance(data.get("model"), dict):
+            return data, candidate
+    return None, None
 
 
 def load_run(
@@ -453,40 +484,42 @@ def load_run(
 ) -> tuple[SGLParams, Config]:
     """Params (``sgl_jax.load``) and the Config to evaluate them with.
 
-    The Config is ``<path>/config.json`` when the training run wrote one, else the paper
-    preset of ``dataset``; its model section must equal the checkpoint's (else
-    :class:`EvaluationError` naming the differing fields), then ``overrides`` (``key=value``)
-    apply.
+    ``path`` is a training workdir or a params directory. The Config is the run's own (the
+    checkpoint's ``config`` item, or ``<path>/config.json``), else the paper preset of
+    ``dataset`` (default 7scenes). A checkpoint whose tree does not fit its architecture, or
+    whose architecture differs from the run config's ``model`` section, is an
+    :class:`EvaluationError` naming the files; ``overrides`` (``key=value``) apply last.
     """
-    from sgl_jax import api  # the api module imports this one's siblings; keep import order
-
     path = Path(path)
     if not path.exists():
         raise EvaluationError(f"workdir {path} does not exist")
     try:
-        params = api.load(path)
+        params_dir = checkpoint.find_params_dir(path)
+    except FileNotFoundError as error:
+        raise EvaluationError(f"no params in {path}: {error}") from error
+    try:
+        params = api.load(params_dir)
     except Exception as error:  # noqa: BLE001 - orbax raises many types; all mean "unusable"
         raise EvaluationError(
-            f"cannot load params from {path}: {type(error).__name__}: {error}"
+            f"checkpoint {params_dir} does not match its architecture "
+            f"({checkpoint.MODEL_CONFIG_FILE} or the run config): {type(error).__name__}: "
+            f"{str(error)[:500]}"
         ) from error
-    run_config = path / RUN_CONFIG_FILE
-    if run_config.exists():
-        try:
-            config = config_lib.load_json(Config, run_config)
-        except (ValueError, TypeError, KeyError) as error:
-            raise EvaluationError(f"{run_config} is not a valid config: {error}") from error
+    data, source = _run_config_data(params_dir, path)
+    if data is None:
+        config = config_lib.load_preset(dataset or "7scenes", "paper")
+    else:
+        config = config_lib.from_dict(Config, data)
         if config.model != params.config:
             differing = [
-                f"{f.name}: config {getattr(config.model, f.name)!r}, "
+                f"{f.name}: run config {getattr(config.model, f.name)!r}, "
                 f"checkpoint {getattr(params.config, f.name)!r}"
                 for f in dataclasses.fields(config.model)
                 if getattr(config.model, f.name) != getattr(params.config, f.name)
             ]
             raise EvaluationError(
-                f"checkpoint in {path} does not match {run_config}: " + "; ".join(differing)
+                f"checkpoint {params_dir} does not match {source}: " + "; ".join(differing)
             )
-    else:
-        config = config_lib.load_preset(dataset or "7scenes", "paper")
     config = dataclasses.replace(config, model=params.config)
     return params, config_lib.override(config, list(overrides))
 
@@ -515,10 +548,11 @@ def write_figures(
 ) -> list[Path]:
     """Trajectory, error curves and ``config.eval.saliency_frames`` saliency maps as PNGs.
 
-    ``result`` is an :func:`evaluate_scene` output; the saliency maps re-run ``predict`` on
-    evenly spaced evaluated frames (at the result's alpha) for their confidence maps.
+    ``result`` is an :func:`evaluate_scene` output; the saliency maps re-run the network and
+    selection on evenly spaced evaluated frames (at the result's alpha) for their confidence
+    maps, which the evaluation does not keep.
     """
-    from sgl_jax import api, figures
+    from sgl_jax import figures  # matplotlib is optional; only figures need it
 
     directory = Path(directory)
     scene, per_frame = result["scene"], result["frames"]
@@ -541,23 +575,26 @@ def write_figures(
         ),
     ]
     count = min(config.eval.saliency_frames, len(per_frame))
-    picks = np.linspace(0, len(per_frame) - 1, count).round().astype(int) if count else []
-    for pick in picks:
-        record = per_frame[pick]
-        frame = frames[record["index"]]
-        prediction = api.predict(
-            params, frame.image, frame.K, alpha=result["alpha"], pnp_config=config.pnp
-        )
-        paths.append(
-            figures.plot_saliency(
-                frame.image,
-                np.asarray(prediction.conf_map),
-                np.asarray(prediction.pixels),
-                np.asarray(prediction.mask),
-                directory / f"{_file_stem(scene)}_saliency_{record['index']:05d}.png",
-                title=f"{tag}: {record['name']}",
+    picked = [per_frame[i] for i in np.linspace(0, len(per_frame) - 1, count).round().astype(int)]
+    subset = [frames[record["index"]] for record in picked]
+    alpha = jnp.asarray([result["alpha"]], jnp.float32)
+    # The evaluation's own jitted network and selection, at its batch size: no new compile.
+    for batch in _batches(subset, result["batch_size"], params.config.patch_size, False, []):
+        _, conf = _network(params, batch.images)
+        kp = _select(conf, alpha)
+        conf, pixels, mask = jax.device_get((conf, kp.pixels[0], kp.mask[0]))
+        for row, position in enumerate(batch.indices):
+            record = picked[position]
+            paths.append(
+                figures.plot_saliency(
+                    batch.images[row],
+                    conf[row],
+                    pixels[row],
+                    mask[row],
+                    directory / f"{_file_stem(scene)}_saliency_{record['index']:05d}.png",
+                    title=f"{tag}: {record['name']}",
+                )
             )
-        )
     return paths
 
 

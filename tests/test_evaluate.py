@@ -1,0 +1,251 @@
+"""Batch evaluation against unbatched predict, the alpha sweep's single forward, bin/eval."""
+
+import dataclasses
+import importlib.machinery
+import importlib.util
+import json
+import math
+import shutil
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import sgl_jax
+from sgl_jax import checkpoint, evaluate
+from sgl_jax.config import Config, ModelConfig, PnPConfig, save_json
+from sgl_jax.data import open_scene, synthetic
+
+BATCH = 2  # 5 test frames: two full batches and a padded one
+TINY = synthetic.SyntheticSceneConfig(
+    width=64, height=48, train_sequences=1, train_frames=2, test_sequences=1, test_frames=5
+)
+SUMMARY_KEYS = {
+    "frames",
+    "median_translation_cm",
+    "median_rotation_deg",
+    "within_5cm_5deg",
+    "within_2cm_2deg",
+    "within_10cm_10deg",
+    "failures",
+    "frames_per_second",
+}
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data")
+    synthetic.make_scene(root / "tiny", TINY, seed=0, workers=1, progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def frames(data_root):
+    return open_scene("tiny", data_root).split("test")
+
+
+@pytest.fixture(scope="module")
+def params(frames):
+    # Spread-out random coordinates (large final-layer init) so that RANSAC finds poses and
+    # the comparison below is between real solutions, not between two identity fallbacks.
+    model_config = ModelConfig(width=0.125, coord_init_scale=3.0)
+    centre = np.mean(frames.cam_to_world[:, :3, 3], axis=0)
+    return sgl_jax.init(jax.random.PRNGKey(0), model_config, scene_center=centre)
+
+
+# Jitted to compile once instead of dispatching op by op; still one image, no batch.
+predict = jax.jit(sgl_jax.predict, static_argnames="pnp_config")
+
+
+def _config(**pnp):
+    return Config(pnp=dataclasses.replace(PnPConfig(), **pnp))
+
+
+def test_padded_last_batch_matches_unbatched_predict(params, frames):
+    config = _config()
+    before = evaluate._network._cache_size()
+    result = evaluate.evaluate_scene(params, frames, config, batch_size=BATCH, progress=False)
+    # One compile for three batches, the padded last one included.
+    assert evaluate._network._cache_size() == before + 1
+    assert [r["name"] for r in result["frames"]] == frames.names
+    assert any(r["success"] for r in result["frames"])
+    for record in result["frames"]:
+        frame = frames[record["index"]]
+        expected = predict(
+            params, frame.image, frame.K, alpha=config.selection.alpha, pnp_config=config.pnp
+        )
+        assert record["kept"] == int(np.sum(expected.mask))
+        assert record["success"] == bool(expected.success)
+        assert record["inliers"] == int(expected.num_inliers)
+        if record["success"]:
+            np.testing.assert_allclose(record["cam_to_world"], expected.cam_to_world, atol=1e-3)
+    # Evaluating again (other frame count, same batch size) reuses the compiled network.
+    evaluate.evaluate_scene(params, [frames[0]], config, batch_size=BATCH, progress=False)
+    assert evaluate._network._cache_size() == before + 1
+
+
+def test_errors_follow_the_predicted_pose(params, frames):
+    result = evaluate.evaluate_scene(params, frames, _config(), batch_size=BATCH, progress=False)
+    for record in result["frames"]:
+        gt, pred = np.array(record["gt_cam_to_world"]), np.array(record["cam_to_world"])
+        np.testing.assert_allclose(gt, frames.cam_to_world[record["index"]])
+        if record["success"]:
+            centre_cm = 100 * np.linalg.norm(gt[:3, 3] - pred[:3, 3])
+            assert record["translation_error_cm"] == pytest.approx(centre_cm)
+        else:
+            assert record["translation_error_cm"] == math.inf
+    summary = result["summary"]
+    assert set(summary) == SUMMARY_KEYS
+    assert summary["frames"] == len(frames)
+    assert summary["failures"] == sum(not r["success"] for r in result["frames"])
+
+
+def test_failed_pnp_counts_as_failure(params, frames):
+    # PnP cannot succeed with fewer kept points than it needs: every frame must fail loudly.
+    config = _config(min_points=10_000)
+    result = evaluate.evaluate_scene(params, frames, config, batch_size=BATCH, progress=False)
+    summary = result["summary"]
+    assert summary["frames"] == len(frames) and summary["failures"] == len(frames)
+    assert summary["median_translation_cm"] == math.inf
+    assert summary["within_10cm_10deg"] == 0.0
+
+
+def test_sweep_runs_the_network_once_per_frame(params, frames, monkeypatch):
+    calls = []
+    network = evaluate._network
+
+    def counting(p, images):
+        calls.append(images.shape[0])
+        return network(p, images)
+
+    monkeypatch.setattr(evaluate, "_network", counting)
+    alphas = [0.5, 0.8, 0.95]
+    sweep = evaluate.sweep_alpha(
+        params, frames, alphas, _config(), batch_size=BATCH, progress=False
+    )
+    # One warm-up (compile) call plus one per batch: ceil(5 / 2) = 3 batches.
+    assert len(calls) == 1 + math.ceil(len(frames) / BATCH)
+    assert sweep["alphas"] == alphas and len(sweep["results"]) == 3
+    kept = np.array([[r["kept"] for r in result["frames"]] for result in sweep["results"]])
+    assert np.all(np.diff(kept, axis=0) <= 0)  # a higher threshold keeps no more patches
+    monkeypatch.setattr(evaluate, "_network", network)
+    single = evaluate.evaluate_scene(
+        params, frames, _config(), alpha=0.95, batch_size=BATCH, progress=False
+    )
+    for swept, alone in zip(sweep["results"][2]["frames"], single["frames"], strict=True):
+        assert swept["kept"] == alone["kept"] and swept["success"] == alone["success"]
+        assert swept["inliers"] == alone["inliers"]
+
+
+def test_parse_sweep():
+    assert evaluate.parse_sweep("0.5:0.99:0.05") == pytest.approx(
+        [0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95]
+    )
+    assert evaluate.parse_sweep("0.7:0.9:0.1") == pytest.approx([0.7, 0.8, 0.9])
+    with pytest.raises(ValueError, match="START:STOP:STEP"):
+        evaluate.parse_sweep("0.5-0.9")
+
+
+def test_json_round_trip_keeps_failures_infinite(tmp_path):
+    result = {
+        "scene": "x",
+        "alpha": 0.8,
+        "summary": {"median_translation_cm": math.inf, "median_rotation_deg": 1.0},
+        "frames": [{"translation_error_cm": math.inf, "rotation_error_deg": math.inf}],
+    }
+    path = evaluate.write_json(result, tmp_path / "r.json")
+    text = path.read_text()
+    assert "Infinity" not in text and json.loads(text)["summary"]["median_translation_cm"] is None
+    (loaded,) = evaluate.load_results(path)
+    assert loaded["summary"]["median_translation_cm"] == math.inf
+    assert loaded["frames"][0]["rotation_error_deg"] == math.inf
+
+
+# ---- bin/eval end to end -------------------------------------------------------------------
+
+
+def _bin_eval():
+    path = Path(__file__).resolve().parents[1] / "bin" / "eval"
+    loader = importlib.machinery.SourceFileLoader("bin_eval", str(path))
+    spec = importlib.util.spec_from_loader("bin_eval", loader)
+    module = importlib.util.module_from_spec(spec)
+    loader.exec_module(module)
+    return module.main
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory, params):
+    directory = tmp_path_factory.mktemp("run")
+    checkpoint.save_params(directory / "params", params)
+    save_json(dataclasses.replace(Config(), model=params.config), directory / "config.json")
+    return directory
+
+
+def test_bin_eval_end_to_end(workdir, data_root, tmp_path, capsys):
+    main = _bin_eval()
+    out = tmp_path / "tiny.json"
+    figure_dir = tmp_path / "figures"
+    args = ["--scene", "tiny", "--workdir", str(workdir), "--data-root", str(data_root)]
+    args += ["--json", str(out), "--batch", str(BATCH), "--quiet"]
+    assert main(args + ["--alpha-sweep", "0.7:0.9:0.1", "--figures", str(figure_dir)]) == 0
+    sweep = json.loads(out.read_text())
+    assert [r["alpha"] for r in sweep["results"]] == pytest.approx([0.7, 0.8, 0.9])
+    for result in sweep["results"]:
+        assert set(result["summary"]) == SUMMARY_KEYS
+        assert len(result["frames"]) == TINY.test_frames
+    pngs = sorted(p.name for p in figure_dir.glob("*.png"))
+    assert "tiny_alpha_sweep.png" in pngs and "tiny_trajectory.png" in pngs
+    assert "tiny_errors.png" in pngs and sum("saliency" in p for p in pngs) == 3
+    assert all((figure_dir / p).stat().st_size > 5_000 for p in pngs)
+    table = (tmp_path / "table.md").read_text()
+    assert table.count("| tiny |") == 3  # one row per alpha
+    assert "| tiny |" in capsys.readouterr().out
+
+    assert main(args + ["--alpha", "0.8"]) == 0
+    single = json.loads(out.read_text())
+    assert set(single["summary"]) == SUMMARY_KEYS and single["alpha"] == 0.8
+    merged = tmp_path / "merged.md"
+    assert main(["--merge", str(out), "--table", str(merged)]) == 0
+    assert merged.read_text().count("| tiny |") == 1
+
+
+def test_bin_eval_checkpoint_config_mismatch(workdir, data_root, tmp_path, capsys):
+    main = _bin_eval()
+    bad = tmp_path / "bad_run"
+    shutil.copytree(workdir, bad)
+    args = ["--scene", "tiny", "--workdir", str(bad), "--data-root", str(data_root), "--quiet"]
+    save_json(Config(model=ModelConfig(width=0.25)), bad / "config.json")
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "does not match" in err and "config.json" in err and "width" in err
+    # An architecture file that does not fit the saved tree: orbax cannot restore it.
+    (bad / "config.json").unlink()
+    model_file = bad / "params" / checkpoint.MODEL_CONFIG_FILE
+    model_file.write_text(model_file.read_text().replace('"width": 0.125', '"width": 0.25'))
+    assert main(args) == 2
+    assert "does not match its architecture" in capsys.readouterr().err
+    assert main(["--scene", "tiny", "--workdir", str(tmp_path / "nothing"), "--quiet"]) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_bin_eval_bad_frame_and_missing_test_split(workdir, data_root, tmp_path, capsys):
+    scene = tmp_path / "data" / "broken"
+    synthetic.make_scene(scene, TINY, seed=1, workers=1, progress=False)
+    colour = scene / "seq-02" / "frame-000003.color.png"
+    colour.write_bytes(colour.read_bytes()[:200])  # truncated PNG
+    main = _bin_eval()
+    args = ["--scene", "broken", "--workdir", str(workdir), "--data-root", str(tmp_path / "data")]
+    args += ["--json", str(tmp_path / "b.json"), "--batch", str(BATCH), "--quiet"]
+    assert main(args) != 0
+    err = capsys.readouterr().err
+    assert "frame-000003.color.png" in err and "--skip-bad-frames" in err
+    assert main(args + ["--skip-bad-frames"]) == 0
+    result = json.loads((tmp_path / "b.json").read_text())
+    assert [s["name"] for s in result["skipped"]] == ["seq-02/frame-000003"]
+    assert result["summary"]["frames"] == TINY.test_frames - 1
+    assert "skipped 1 bad test frames" in capsys.readouterr().err
+
+    (scene / "TestSplit.txt").write_text("")
+    assert main(args) != 0
+    assert "TestSplit.txt" in capsys.readouterr().err
