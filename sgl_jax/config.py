@@ -155,7 +155,7 @@ class BundleConfig:
     fundamental_threshold_px: float = 1.0  # USAC_MAGSAC epipolar inlier threshold
     fundamental_confidence: float = 0.999
     fundamental_iterations: int = 10_000
-    homography_threshold_px: float = 1.0  # USAC_MAGSAC homography inlier threshold
+    homography_threshold_px: float = 1.5  # USAC_MAGSAC homography inlier threshold
     planar_inlier_ratio: float = 0.8  # H inliers >= this x F inliers: keep H's (COLMAP)
     min_matches: int = 15  # a pair with fewer verified matches keeps none
     max_tracks: int = 1024  # T: rows of a bundle's fixed-shape match table
