@@ -514,3 +514,27 @@ def filter_tracks(
     mask = mask & (jnp.sum(mask, axis=1, keepdims=True) >= 2)
     pixels = keypoint_pixels[slots, track_patch] if snap else track_pixels
     return jnp.where(mask[..., None], pixels, 0.0).astype(jnp.float32), mask
+
+
+def table_stats(
+    table: BundleTable,
+    image_hw: tuple[int, int],
+    config: BundleConfig,
+    pixel_scale: tuple[float, float] = (1.0, 1.0),
+) -> dict[str, float]:
+    """Summary numbers of a scene's bundles (for logs and docs; builds every bundle once)."""
+    counts = np.diff(table.offsets)
+    batch = bundle_batch(np.arange(len(table.names)), table, image_hw, config, pixel_scale)
+    lengths = batch["track_mask"].sum(-1)  # [N, T]
+    tracks = (lengths >= 2).sum(-1)
+    return {
+        "frames": len(table.names),
+        "pairs": len(table.pairs),
+        "missing_neighbours": int((table.neighbours < 0).sum()),
+        "matches_per_pair_median": float(np.median(counts)) if len(counts) else 0.0,
+        "matches_per_pair_p10": float(np.percentile(counts, 10)) if len(counts) else 0.0,
+        "pairs_without_matches": int((counts == 0).sum()),
+        "tracks_per_bundle_median": float(np.median(tracks)),
+        "tracks_per_bundle_max": int(tracks.max()),
+        "observations_per_track_mean": float(lengths[lengths >= 2].mean()) if tracks.any() else 0.0,
+    }

@@ -300,6 +300,10 @@ def test_table_cache_tracks_and_reuse(frames, tmp_path):
     assert (lengths >= 2).sum() > 50 and set(np.unique(lengths)) <= {0, 2, 3}
     assert np.all(np.diff(lengths) <= 0)  # longer tracks first
     assert (lengths == 3).sum() > 10
+    stats = bundles.table_stats(table, image_hw, config, scale)
+    assert (stats["frames"], stats["pairs"], stats["missing_neighbours"]) == (4, 3, 2)
+    assert stats["tracks_per_bundle_max"] >= (lengths >= 2).sum()
+    assert 2 <= stats["observations_per_track_mean"] <= 3
     for slot in range(3):
         seen = mask[:, slot]
         cells = np.floor(pixels[seen, slot] / 8).astype(int)
