@@ -566,6 +566,7 @@ def write_figures(
             np.array([r["success"] for r in per_frame]),
             directory / f"{_file_stem(scene)}_trajectory.png",
             title=f"{tag}: ground truth (green) vs predicted (blue) camera centres",
+            segments=[r["name"].rsplit("/", 1)[0] for r in per_frame],  # one line per sequence
         ),
         figures.plot_error_curves(
             np.array([r["translation_error_cm"] for r in per_frame]),

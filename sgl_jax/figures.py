@@ -10,6 +10,7 @@ they are safe in threads and in tests.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -69,12 +70,14 @@ def plot_trajectory(
     success: np.ndarray,
     path: str | Path,
     title: str = "",
+    segments: Sequence[str] | None = None,
 ) -> Path:
     """Ground-truth vs predicted camera centres (the paper's "Localization Trajectories").
 
     gt_cam_to_world, pred_cam_to_world: [N, 4, 4]; success: [N] bool (failed frames are not
-    drawn; their count is in the legend). Left: top view, right: side view. The view is fitted
-    to the ground truth, so wild predictions do not squash it; their count is printed.
+    drawn; their count is in the legend); segments: [N] labels (e.g. the sequence), the ground
+    truth line breaks where the label changes. Left: top view, right: side view. The view is
+    fitted to the ground truth, so wild predictions do not squash it; their count is printed.
     """
     gt = np.asarray(gt_cam_to_world, dtype=np.float64)
     pred = np.asarray(pred_cam_to_world, dtype=np.float64)
@@ -86,6 +89,11 @@ def plot_trajectory(
         or ok.shape != gt[:, 0, 0].shape
     ):
         raise ValueError(f"need [N, 4, 4] poses and [N] success, got {gt.shape}, {pred.shape}")
+    labels = np.asarray(segments if segments is not None else np.zeros(len(gt)))
+    if labels.shape != ok.shape:
+        raise ValueError(f"segments must have one label per frame, got {labels.shape}")
+    breaks = np.flatnonzero(labels[1:] != labels[:-1]) + 1
+    runs = np.split(np.arange(len(gt)), breaks)
     h1, h2, up = _view_axes(gt)
     gt_c = gt[:, :3, 3]
     pred_c = pred[ok, :3, 3]
@@ -97,7 +105,9 @@ def plot_trajectory(
     for i, (name, a, b, xlabel, ylabel) in enumerate(views):
         ax = fig.add_subplot(1, 2, i + 1)
         gx, gy = gt_c @ a, gt_c @ b
-        ax.plot(gx, gy, "-", color=GT_COLOR, lw=1.5, label="ground truth")
+        for j, run in enumerate(runs):
+            label = "ground truth" if j == 0 else None
+            ax.plot(gx[run], gy[run], ".-", color=GT_COLOR, lw=1.5, ms=3, label=label)
         ax.plot(pred_c @ a, pred_c @ b, ".", color=PRED_COLOR, ms=4, label="SGL (ours)")
         # A square window around the ground truth keeps metres equal on both axes.
         half = 0.65 * max(np.ptp(gx), np.ptp(gy), 0.2)
@@ -153,6 +163,7 @@ def plot_saliency(
         raise ValueError(f"image must be [H, W, 3], got {image.shape}")
     conf = confidence_image(conf_map)
     kept = pixels[mask]
+    dot = float(np.clip(20_000 / max(len(mask), 1), 1.0, 6.0))  # dense grids get smaller dots
     fig = _figure(figsize=(11, 4.4))
     ax = fig.add_subplot(1, 2, 1)
     ax.imshow(image)
@@ -167,7 +178,7 @@ def plot_saliency(
     fig.colorbar(shown, ax=ax2, fraction=0.035)
     for axis in (ax, ax2):
         # Pixel centres are at +0.5; imshow puts pixel i's centre at i, hence the shift.
-        axis.scatter(kept[:, 0] - 0.5, kept[:, 1] - 0.5, s=6, c=KEPT_COLOR, edgecolors="none")
+        axis.scatter(kept[:, 0] - 0.5, kept[:, 1] - 0.5, s=dot, c=KEPT_COLOR, edgecolors="none")
         axis.set_axis_off()
     if title:
         fig.suptitle(title)
@@ -208,8 +219,12 @@ def plot_error_curves(
         cdf.set_xlabel(f"{name} error ({unit})")
         cdf.set_ylabel("fraction of frames below")
         cdf.grid(alpha=0.3)
-        if len(finite):
+        # Errors span decades once most frames are good; a log axis keeps both ends readable.
+        if len(finite) and finite[0] > 0 and finite[-1] / finite[0] > 20:
+            from matplotlib.ticker import NullFormatter
+
             cdf.set_xscale("log")
+            cdf.xaxis.set_minor_formatter(NullFormatter())
     if title:
         fig.suptitle(title)
     fig.tight_layout()
