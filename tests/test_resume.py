@@ -1,0 +1,91 @@
+"""Checkpoints: a run stopped mid-way and resumed ends with the params of an unbroken run of the
+same seed (across the stage boundary); a NaN stops training with a clear message and leaves
+the last good checkpoint restorable."""
+
+import jax
+import numpy as np
+import pytest
+
+from sgl_jax import train
+from sgl_jax.config import BundleConfig, Config, DataConfig, ModelConfig, TrainConfig
+from sgl_jax.data import open_scene, synthetic
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data")
+    scene_config = synthetic.SyntheticSceneConfig(
+        width=64, height=48, train_sequences=1, train_frames=8, test_sequences=1, test_frames=2
+    )
+    synthetic.make_scene(root / "tiny", scene_config, seed=0, progress=False)
+    return open_scene(str(root / "tiny"))
+
+
+def _config(**train_fields) -> Config:
+    fields = dict(
+        batch_size=2,
+        stage1_steps=3,
+        stage2_steps=2,
+        learning_rate=1e-3,
+        warmup_steps=0,
+        stage2_warmup_steps=0,
+        bundle_size=2,
+        checkpoint_every=3,
+        keep_checkpoints=2,
+        log_every=1,
+    )
+    fields.update(train_fields)
+    return Config(
+        dataset="synthetic",
+        model=ModelConfig(width=0.125, spatial_layers=2),
+        data=DataConfig(image_height=48, image_width=64),
+        bundle=BundleConfig(max_tracks=32, min_matches=8),
+        train=TrainConfig(**fields),
+    )
+
+
+def _leaves(state):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(state.params.variables)]
+
+
+def test_stopped_and_resumed_run_equals_unbroken_run(scene, tmp_path):
+    config = _config()
+    unbroken = train.train(config, scene, tmp_path / "unbroken", progress=False)
+    # Stop after step 4 (the first stage-2 step); the newest checkpoint is step 3, so the
+    # resumed run redoes step 4, including the stage-2 optimiser reset.
+    broken = train.train(config, scene, tmp_path / "broken", progress=False, stop_at=4)
+    assert int(broken.state.step) == 4 and broken.last_checkpoint == 3
+    resumed = train.train(config, scene, tmp_path / "broken", progress=False, resume=True)
+    assert resumed.resumed_from == 3
+    assert int(resumed.state.step) == int(unbroken.state.step) == 5
+    for a, b in zip(_leaves(unbroken.state), _leaves(resumed.state), strict=True):
+        np.testing.assert_array_equal(a, b)
+    moved = max(
+        float(np.max(np.abs(a - b)))
+        for a, b in zip(_leaves(unbroken.state), _leaves(broken.state), strict=True)
+    )
+    assert moved > 0  # step 5 changed the params, so the equality above is not vacuous
+    # keep_checkpoints=2: steps 3 and 5 remain; the saved config sits beside them.
+    steps = sorted(int(p.name) for p in (tmp_path / "broken" / "checkpoints").iterdir())
+    assert steps == [3, 5]
+    assert (tmp_path / "broken" / "checkpoints" / "5" / "config").is_dir()
+    assert (tmp_path / "broken" / train.CONFIG_FILE).exists()
+    lines = (tmp_path / "broken" / train.METRICS_FILE).read_text().splitlines()
+    assert len(lines) == 4 + 2  # steps 1-4, then 4-5 again after the resume
+
+
+def test_nan_stops_with_step_and_stage_and_keeps_last_good_checkpoint(scene, tmp_path):
+    # A learning rate of 1e30 makes the weights overflow after the first update.
+    config = _config(learning_rate=1e30, checkpoint_every=1, stage1_steps=4, stage2_steps=0)
+    with pytest.raises(train.TrainingDiverged, match=r"step 1 \(stage 1\).*checkpoint 1"):
+        train.train(config, scene, tmp_path, progress=False)
+    manager = train.checkpoint_manager(tmp_path, config.train)
+    assert manager.latest_step() == 1
+    from sgl_jax import model
+
+    target = train.create_train_state(
+        model.init_params(jax.random.PRNGKey(0), config.model), config.train
+    )
+    state, step = train.restore_checkpoint(manager, target)
+    assert step == 1 and int(state.step) == 1
+    assert all(np.all(np.isfinite(x)) for x in _leaves(state))

@@ -1,0 +1,151 @@
+"""Training: schedule and optimiser against hand computation, a few steps of each stage lower
+the loss on a tiny synthetic scene, stage-2 batches and the command-line config logic."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sgl_jax import bundles, model, train
+from sgl_jax.config import BundleConfig, Config, DataConfig, ModelConfig, TrainConfig
+from sgl_jax.data import open_scene, pipeline, synthetic
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """A 64x48 synthetic scene (8 train, 4 test frames) and a matching tiny config."""
+    root = tmp_path_factory.mktemp("data")
+    scene_config = synthetic.SyntheticSceneConfig(
+        width=64, height=48, train_sequences=1, train_frames=8, test_sequences=1, test_frames=4
+    )
+    synthetic.make_scene(f"{root}/tiny", scene_config, seed=0, progress=False)
+    config = Config(
+        dataset="synthetic",
+        model=ModelConfig(width=0.125, spatial_layers=2),
+        data=DataConfig(image_height=48, image_width=64, augment=False),
+        bundle=BundleConfig(max_tracks=64, min_matches=8),
+        train=TrainConfig(
+            batch_size=2,
+            stage1_steps=8,
+            stage2_steps=4,
+            learning_rate=2e-3,
+            stage2_learning_rate=1e-4,
+            warmup_steps=0,
+            stage2_warmup_steps=0,
+            bundle_size=2,
+        ),
+    )
+    return open_scene(f"{root}/tiny"), config, root
+
+
+def test_schedule_warmup_then_cosine_matches_hand_computation():
+    cfg = TrainConfig(learning_rate=1e-3, warmup_steps=10, stage1_steps=100, final_lr_fraction=0.1)
+    schedule = train.learning_rate_schedule(cfg, 1)
+    peak, end = 1e-3, 1e-4
+    for step in (0, 5, 10, 40, 99):
+        if step < 10:
+            expected = peak / 10 + (peak - peak / 10) * step / 10
+        else:
+            frac = (step - 10) / 90
+            expected = end + (peak - end) * 0.5 * (1 + np.cos(np.pi * frac))
+        np.testing.assert_allclose(float(schedule(step)), expected, rtol=1e-5)
+    # Warmup is capped at a quarter of a short stage.
+    short = dataclasses.replace(cfg, stage2_steps=8, stage2_warmup_steps=100)
+    np.testing.assert_allclose(
+        float(train.learning_rate_schedule(short, 2)(2)), short.stage2_learning_rate, rtol=1e-5
+    )
+
+
+def test_first_adam_step_moves_each_weight_by_the_learning_rate():
+    """Adam's first update is -lr * g / (|g| + eps): each weight moves by ~lr against g."""
+    cfg = TrainConfig(learning_rate=1e-2, warmup_steps=0, stage1_steps=10, grad_clip_norm=1e9)
+    params = model.SGLParams(
+        variables={"params": {"w": jnp.array([1.0, -2.0, 3.0])}},
+        scene_center=jnp.zeros(3),
+        config=ModelConfig(width=0.125),
+    )
+    state = train.create_train_state(params, cfg)
+    grads = {"params": {"w": jnp.array([0.5, -4.0, 1e-3])}}
+    new_state, grad_norm = train._apply_gradients(state, grads, cfg, stage=1)
+    expected = np.array([1.0, -2.0, 3.0]) - 1e-2 * np.sign([0.5, -4.0, 1e-3])
+    np.testing.assert_allclose(new_state.params.variables["params"]["w"], expected, rtol=1e-4)
+    np.testing.assert_allclose(float(grad_norm), np.linalg.norm([0.5, -4.0, 1e-3]), rtol=1e-6)
+    assert int(new_state.step) == 1
+
+
+def _state(config: Config, frames) -> train.TrainState:
+    from sgl_jax.data import targets
+
+    center = targets.mean_scene_coordinate(frames)
+    params = model.init_params(jax.random.PRNGKey(0), config.model, center)
+    return train.create_train_state(params, config.train)
+
+
+def test_stage1_steps_lower_the_loss(tiny):
+    scene, config, _ = tiny
+    frames = scene.split("train")
+    batch = pipeline.make_batch(frames, config.data, 2, seed=0, step=0)
+    state = _state(config, frames)
+    losses = []
+    for step in range(8):
+        state, metrics = train.train_step_stage1(state, batch, train.step_key(0, step), config)
+        losses.append(float(metrics["loss"]))
+    assert np.all(np.isfinite(losses))
+    assert losses[-1] < 0.8 * losses[0], losses
+    assert int(state.step) == 8
+
+
+def test_stage2_batches_and_steps_lower_the_loss(tiny, tmp_path):
+    scene, config, _ = tiny
+    frames = scene.split("train")
+    table = bundles.build_bundle_table(frames, tmp_path, config.bundle, config.train.bundle_size)
+    make = train.BundleBatches(frames, table, config)
+    batch = make(3)
+    n = config.train.bundle_size + 1
+    assert batch["image"].shape == (2, n, 48, 64, 3)
+    assert batch["coords"].shape == (2, n, 6, 8, 64, 3)
+    assert batch["tracks"].shape == (2, 64, n)
+    # Bundle slot 0 is the anchor drawn like the stage-1 order; images are the frames'
+    # un-augmented examples.
+    anchors = pipeline.batch_indices(len(frames), 2, config.train.seed, 3)
+    np.testing.assert_array_equal(batch["bundle_index"][:, 0], anchors)
+    np.testing.assert_array_equal(batch["image"][1, 0], frames[int(anchors[1])].image)
+    np.testing.assert_array_equal(make(3)["tracks"], batch["tracks"])
+
+    # Stage 2 starts from a briefly trained stage 1 (random coordinates give no RANSAC pose).
+    state = _state(config, frames)
+    first = pipeline.make_batch(frames, config.data, 2, seed=0, step=0)
+    for step in range(8):
+        state, _ = train.train_step_stage1(state, first, train.step_key(0, step), config)
+    state = train.start_stage(state, config.train, 2)
+    stage2 = dataclasses.replace(
+        config, train=dataclasses.replace(config.train, stage2_learning_rate=3e-4)
+    )
+    losses = []
+    for step in range(4):
+        state, metrics = train.train_step_stage2(state, batch, train.step_key(0, step), stage2)
+        losses.append(float(metrics["loss"]))
+        assert np.isfinite(float(metrics["grad_norm"])) and float(metrics["grad_norm"]) > 0
+    assert losses[-1] < losses[0], losses
+
+
+def test_scale_steps_keeps_the_preset_ratio_and_run_config_reads_saved_config(tmp_path):
+    config = Config(train=TrainConfig(stage1_steps=1500, stage2_steps=100))
+    scaled = train.scale_steps(config, 160)
+    assert (scaled.train.stage1_steps, scaled.train.stage2_steps) == (150, 10)
+    with pytest.raises(ValueError, match="--steps"):
+        train.scale_steps(config, 0)
+    fresh = train.run_config("synthetic", tmp_path, preset="cpu", steps=None, resume=True)
+    assert fresh.dataset == "synthetic"
+    from sgl_jax import config as config_lib
+
+    saved = config_lib.override(fresh, ["train.batch_size=6"])
+    config_lib.save_json(saved, tmp_path / train.CONFIG_FILE)
+    resumed = train.run_config(
+        "synthetic", tmp_path, preset="cpu", steps=None, resume=True, overrides=("train.seed=3",)
+    )
+    assert resumed.train.batch_size == 6 and resumed.train.seed == 3
+    assert train.dataset_of("fire", None) == "7scenes"
+    assert train.dataset_of("KingsCollege", None) == "cambridge"
