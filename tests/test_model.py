@@ -10,7 +10,7 @@ import pytest
 from sgl_jax.config import ModelConfig
 from sgl_jax.model import apply, brelu1, init_params, param_count, sinusoidal_position_encoding
 
-TINY = ModelConfig(width=0.125)
+TINY = ModelConfig(width=0.125, spatial_layers=2)  # same as test_api/test_checkpoint
 
 
 @pytest.fixture(scope="module")
@@ -96,9 +96,9 @@ def test_uint8_and_float_inputs_agree(tiny_params):
 def test_bfloat16_compute_close_to_float32(tiny_params):
     config = dataclasses.replace(TINY, dtype="bfloat16")
     params32 = tiny_params
-    params16 = init_params(jax.random.PRNGKey(0), config)
-    leaves = jax.tree_util.tree_leaves(params16.variables)
-    assert all(leaf.dtype == jnp.float32 for leaf in leaves)
+    params16 = tiny_params.replace(config=config)  # same float32 weights, bfloat16 compute
+    abstract = jax.eval_shape(lambda key: init_params(key, config), jax.random.PRNGKey(0))
+    assert all(leaf.dtype == jnp.float32 for leaf in jax.tree_util.tree_leaves(abstract.variables))
     images = jax.random.randint(jax.random.PRNGKey(1), (1, 32, 48, 3), 0, 256).astype(jnp.uint8)
     coords16, conf16 = jax.jit(apply)(params16, images)
     coords32, conf32 = jax.jit(apply)(params32, images)
