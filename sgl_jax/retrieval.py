@@ -246,7 +246,8 @@ def top_k_neighbours(scores: np.ndarray, k: int, min_score: float) -> np.ndarray
     masked = np.where(np.eye(n, dtype=bool), -np.inf, scores)
     order = np.argsort(-masked, axis=1, kind="stable")[:, :k]
     best = np.take_along_axis(masked, order, 1)
-    neighbours = np.where(best >= min_score, order, -1).astype(np.int32)
+    # The image itself (-inf) never qualifies, even with min_score = -inf.
+    neighbours = np.where((best >= min_score) & (best > -np.inf), order, -1).astype(np.int32)
     if k > n - 1:
         neighbours = np.pad(neighbours, ((0, 0), (0, k - neighbours.shape[1])), constant_values=-1)
     return neighbours

@@ -166,7 +166,9 @@ def test_top_k_neighbours_against_sort():
     for i in range(7):
         candidates = [j for j in np.argsort(-scores[i]) if j != i and scores[i, j] >= 0.3][:4]
         np.testing.assert_array_equal(got[i], candidates + [-1] * (4 - len(candidates)))
-    assert retrieval.top_k_neighbours(scores[:3, :3], 4, 0.0).shape == (3, 4)
+    small = retrieval.top_k_neighbours(scores[:3, :3], 4, -np.inf)
+    assert small.shape == (3, 4) and np.all(small[:, 2:] == -1)
+    assert not np.any(small == np.arange(3)[:, None])
 
 
 def test_sparse_depth_grid_matches_depth_map(frames):
