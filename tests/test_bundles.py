@@ -184,6 +184,12 @@ def test_sparse_depth_grid_matches_depth_map(frames):
     )
     dense = retrieval.depth_map_grid(frame.depth, (6, 8))
     np.testing.assert_allclose(sparse, dense, rtol=0.02)
+    # A frame without depth but with SfM points (Cambridge) gets its grid from the points.
+    config = BundleConfig(covis_grid_x=8, covis_grid_y=6)
+    cambridge = dataclasses.replace(frame, depth=None, sparse_pixels=pixels, sparse_points=points)
+    views = retrieval.view_geometry([frames[0], cambridge], config)
+    np.testing.assert_allclose(views.depth_grid[1], sparse, rtol=1e-6)
+    assert views.median_depth[1] == pytest.approx(np.median(sparse), rel=1e-6)
 
 
 def test_matches_agree_with_homography(frames):
