@@ -171,7 +171,10 @@ def plot_saliency(
     ax2 = fig.add_subplot(1, 2, 2)
     ax2.imshow(image.mean(axis=2), cmap="gray", vmin=0, vmax=255)
     extent = (0, conf.shape[1], conf.shape[0], 0)  # pixel corners, as geometry.py defines them
-    shown = ax2.imshow(conf, cmap="inferno", alpha=0.6, extent=extent, vmin=0.0, vmax=1.0)
+    # The threshold is relative (alpha between min and max), so is the colour scale.
+    shown = ax2.imshow(
+        conf, cmap="inferno", alpha=0.7, extent=extent, vmin=conf.min(), vmax=conf.max()
+    )
     ax2.set_xlim(0, image.shape[1])
     ax2.set_ylim(image.shape[0], 0)
     ax2.set_title("confidence (8x8 channels to pixels)")
