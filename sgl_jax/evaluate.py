@@ -458,25 +458,27 @@ RUN_CONFIG_FILE = "config.json"  # a run Config beside a params directory (optio
 
 
 def _run_config_data(params_dir: Path, workdir: Path) -> tuple[dict | None, Path | None]:
-    """The run's Config dict and its file: the checkpoint's ``config`` item, else
-    ``<workdir>/config.json``; (None, None) when neither exists."""
+    """The run's Config dict and its file: the checkpoint's ``config`` item (orbax writes
+    other files beside the JSON there), else ``<workdir>/config.json``; (None, None) if none."""
     item = params_dir.parent / checkpoint.CONFIG_ITEM
-    candidates = (
-        sorted(item.iterdir())
-        if params_dir.name == checkpoint.PARAMS_ITEM and item.is_dir()
-        else []
-    )
-    candidates.append(workdir / RUN_CONFIG_FILE)
-    for candidate in candidates:
-        if not candidate.is_file():
-            continue
-        try:
-            data = json.loads(candidate.read_text())
-        except (UnicodeDecodeError, json.JSONDecodeError) as error:
-            raise EvaluationError(f"{candidate} is not a valid run config: {error}") from error
-        if isinstance(data, dict) and isinstance(data.get("model"), dict):
-            return data, candidate
-    return None, None
+    if params_dir.name == checkpoint.PARAMS_ITEM and item.is_dir():
+        for candidate in sorted(item.iterdir()):
+            try:
+                data = json.loads(candidate.read_text())
+            except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+                continue
+            if isinstance(data, dict) and isinstance(data.get("model"), dict):
+                return data, candidate
+    candidate = workdir / RUN_CONFIG_FILE
+    if not candidate.is_file():
+        return None, None
+    try:
+        data = json.loads(candidate.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise EvaluationError(f"{candidate} is not a valid run config: {error}") from error
+    if not (isinstance(data, dict) and isinstance(data.get("model"), dict)):
+        raise EvaluationError(f"{candidate} is not a run config (no 'model' section)")
+    return data, candidate
 
 
 def load_run(
@@ -614,4 +616,6 @@ def write_sweep_figure(sweep: dict, directory: str | Path) -> Path:
 
 
 def _file_stem(scene: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_" else "_" for c in scene.strip("/")) or "scene"
+    """A file-name-safe stem of a scene name or path (its last component)."""
+    last = Path(scene.rstrip("/\\")).name
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in last) or "scene"

@@ -249,3 +249,21 @@ def test_bin_eval_bad_frame_and_missing_test_split(workdir, data_root, tmp_path,
     (scene / "TestSplit.txt").write_text("")
     assert main(args) != 0
     assert "TestSplit.txt" in capsys.readouterr().err
+
+
+def test_load_run_reads_the_training_checkpoint_layout(params, tmp_path):
+    # <workdir>/checkpoints/<step>/{params, config}: the config item holds the run's Config as
+    # JSON beside orbax's own files, which must be skipped.
+    step = tmp_path / "checkpoints" / "7"
+    checkpoint.save_params(step / "params", params)
+    (step / "config").mkdir()
+    (step / "config" / "commit_success.txt").write_text("done")
+    run = dataclasses.replace(Config(), model=params.config, pnp=PnPConfig(iterations=123))
+    save_json(run, step / "config" / "metadata")
+    loaded, config = evaluate.load_run(tmp_path, ["selection.alpha=0.9"])
+    assert config.pnp.iterations == 123 and config.selection.alpha == 0.9
+    assert config.model == params.config
+    np.testing.assert_allclose(loaded.scene_center, params.scene_center)
+    save_json(Config(model=ModelConfig(width=0.5)), step / "config" / "metadata")
+    with pytest.raises(evaluate.EvaluationError, match="width"):
+        evaluate.load_run(tmp_path)
