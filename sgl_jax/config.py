@@ -170,6 +170,7 @@ class EvalConfig:
     prefetch: int = 2
     thresholds: tuple = ((5.0, 5.0), (2.0, 2.0), (10.0, 10.0))  # (cm, deg) accuracy bins
     saliency_frames: int = 3  # test frames drawn as confidence saliency maps by --figures
+    pnp_workers: int = 4  # host threads solving PnP + RANSAC for the images of a batch
 
 
 @dataclasses.dataclass(frozen=True)

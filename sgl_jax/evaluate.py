@@ -47,6 +47,7 @@ import queue
 import threading
 import time
 from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -239,6 +240,9 @@ def _run(
         config.eval.prefetch,
     )
     bar = tqdm(total=len(frames), desc="evaluate", unit="frame", disable=not progress)
+    # OpenCV releases the GIL, so images of a batch solve PnP in parallel (results do not
+    # depend on the order: RANSAC is seeded per call).
+    pool = ThreadPoolExecutor(max_workers=max(1, config.eval.pnp_workers))
     start = None
     try:
         for batch in batches:
@@ -253,22 +257,32 @@ def _run(
                 (coords.reshape(coords.shape[0], -1, 3), kp.pixels, kp.mask)
             )
             network_ms = 1000.0 * (time.perf_counter() - t0) / batch.count
-            for row in range(batch.count):
-                for a in range(len(alphas)):
-                    t1 = time.perf_counter()
-                    result = pnp.solve_pnp_ransac_host(
-                        coords[row], pixels[a, row], mask[a, row], batch.K[row], config.pnp
-                    )
-                    pnp_ms = 1000.0 * (time.perf_counter() - t1)
-                    records[a].append(
-                        _record(batch, row, result, int(mask[a, row].sum()), network_ms, pnp_ms)
-                    )
+
+            jobs = [(row, a) for row in range(batch.count) for a in range(len(alphas))]
+            solved = pool.map(
+                _timed_pnp,
+                [coords[row] for row, _ in jobs],
+                [pixels[a, row] for row, a in jobs],
+                [mask[a, row] for row, a in jobs],
+                [batch.K[row] for row, _ in jobs],
+                [config.pnp] * len(jobs),
+            )
+            for (row, a), (result, pnp_ms) in zip(jobs, solved, strict=True):
+                kept = int(mask[a, row].sum())
+                records[a].append(_record(batch, row, result, kept, network_ms, pnp_ms))
             bar.update(batch.count)
     finally:
         bar.close()
+        pool.shutdown(wait=True, cancel_futures=True)
     if start is None:
         raise EvaluationError(f"no test frame of {len(frames)} could be loaded: {skipped[:3]}")
     return records, skipped, time.perf_counter() - start
+
+
+def _timed_pnp(points3d, points2d, mask, K, config) -> tuple[pnp.PnPResult, float]:
+    start = time.perf_counter()
+    result = pnp.solve_pnp_ransac_host(points3d, points2d, mask, K, config)
+    return result, 1000.0 * (time.perf_counter() - start)
 
 
 def _record(batch: _Batch, row: int, result: Any, kept: int, network_ms: float, pnp_ms: float):
