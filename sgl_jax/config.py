@@ -137,7 +137,7 @@ class TrainConfig:
     stage2_warmup_steps: int = 20
     grad_clip_norm: float = 10.0  # global-norm gradient clipping
     stage2_regularizer_weight: float = 1.0  # weight of the stage-1 loss inside stage 2
-    stage2_pnp: str = "host"  # initial pose of stage 2: "host" (split step) or "callback"
+    stage2_pnp: str = "callback"  # stage-2 RANSAC: "callback" (inside the step) or "host"
 
 
 @dataclasses.dataclass(frozen=True)
