@@ -208,6 +208,13 @@ def test_bin_eval_end_to_end(workdir, data_root, tmp_path, capsys):
     merged = tmp_path / "merged.md"
     assert main(["--merge", str(out), "--table", str(merged)]) == 0
     assert merged.read_text().count("| tiny |") == 1
+    # Several scenes are rows of one table; each pairs with the --workdir at its position.
+    pair = ["--scene", "tiny", "--workdir", str(workdir)]
+    rows = tmp_path / "rows.md"
+    more = ["--data-root", str(data_root), "--batch", str(BATCH), "--table", str(rows), "--quiet"]
+    assert main(pair + pair + more) == 0
+    assert rows.read_text().count("| tiny |") == 2
+    assert (workdir / "eval" / "tiny.json").is_file()
 
 
 def test_bin_eval_checkpoint_config_mismatch(workdir, data_root, tmp_path, capsys):
