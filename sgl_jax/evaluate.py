@@ -4,8 +4,8 @@ Owns the evaluation loop. A background thread loads test frames and packs them i
 fixed-size batches (the last one padded with blank images and masked, so the jitted network
 compiles once); the network forward (``model.apply``) runs jit-compiled per batch; keypoint
 selection (``keypoints.select_keypoints``) runs jitted and vmapped over the batch and over
-every alpha at once; PnP+RANSAC (``pnp.solve_pnp_ransac_host``, OpenCV) runs per image on the
-host. Errors and summaries come from :mod:`sgl_jax.metrics`.
+every alpha at once; PnP+RANSAC (``pnp.solve_pnp_ransac_host``, OpenCV) runs per image on a
+host thread pool. Errors and summaries come from :mod:`sgl_jax.metrics`.
 
 Public API (``bin/eval`` and the end of ``bin/train`` call these)::
 
@@ -13,10 +13,10 @@ Public API (``bin/eval`` and the end of ``bin/train`` call these)::
                    config: Config | None = None, *, alpha: float | None = None,
                    batch_size: int | None = None, skip_bad_frames: bool = False,
                    name: str | None = None, progress: bool = True) -> dict
-        {"scene": str, "alpha": float, "batch_size": int, "summary": {frames, median_translation_cm,
-         median_rotation_deg, within_5cm_5deg, within_2cm_2deg, within_10cm_10deg, failures,
-         frames_per_second}, "frames": [per-frame dict], "skipped": [{"index", "name",
-         "error"}]}
+        {"scene": str, "alpha": float, "batch_size": int, "summary": {frames,
+         median_translation_cm, median_rotation_deg, within_5cm_5deg, within_2cm_2deg,
+         within_10cm_10deg, failures, frames_per_second}, "frames": [per-frame dict],
+         "skipped": [{"index", "name", "error"}]}
         per-frame dict: name, index, success, translation_error_cm, rotation_error_deg
         (inf on failure), inliers, kept, network_ms, pnp_ms, cam_to_world (predicted [4][4]),
         gt_cam_to_world ([4][4]).
@@ -32,6 +32,7 @@ Public API (``bin/eval`` and the end of ``bin/train`` call these)::
     load_run(path, overrides=(), dataset=None) -> (SGLParams, Config)   params + run config
     open_test_frames(name, data_root, config, skip_bad_frames) -> (Scene, FrameList)
     write_figures(result, frames, params, config, directory) -> list[Path]   (matplotlib)
+    write_sweep_figure(sweep, directory) -> Path;  parse_sweep("0.5:0.99:0.05") -> [alphas]
 
 Failures are never dropped: a failed PnP is a frame with infinite errors; a frame that cannot
 be loaded raises :class:`EvaluationError` naming it, or with ``skip_bad_frames`` is listed
