@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import flax
 import jax
@@ -49,6 +50,7 @@ class Context:
     repeats: int
     peak_gflops: float | None
     use_torch: bool
+    real_steps: bool = True  # also time sgl_jax.train's steps (not only the twin step)
 
 
 def require(name: str):
@@ -253,6 +255,29 @@ class Carry:
         return out
 
 
+def stage1_step(train, params: model.SGLParams, batch_np: dict):
+    """``sgl_jax.train.train_step_stage1`` compiled for this batch, and a :class:`Carry` that
+    runs it on a private copy of ``params`` (the step donates its state)."""
+    config = dataclasses.replace(Config(), model=params.config)
+    own = params.replace(variables=jax.tree.map(jnp.copy, params.variables))
+    state = train.create_train_state(own, config.train, stage=1)
+    batch = {k: jnp.asarray(v) for k, v in batch_np.items()}
+    key = jax.random.key(0)
+    compiled = train.train_step_stage1.lower(state, batch, key, config).compile()
+    return compiled, Carry(compiled, (state,), batch, key)
+
+
+def default_train_step(params: model.SGLParams, shape: Shape):
+    """The real stage-1 step where ``sgl_jax.train`` imports, else the twin step."""
+    batch_np = synthetic_batch(shape)
+    train = optional_module("sgl_jax.train")
+    if train is None:
+        images = jnp.asarray(batch_np["image"])
+        jitted, carry = jax_twin_step(params, images)
+        return "train_twin", Carry(jitted, carry, images)
+    return "train_stage1", stage1_step(train, params, batch_np)[1]
+
+
 def run_forward(ctx: Context, shape: Shape) -> list[dict]:
     cfg = model_config(shape.net, ctx.smoke)
     params = random_params(cfg)
@@ -288,20 +313,12 @@ def run_train(ctx: Context, shape: Shape) -> list[dict]:
     twin = step.lower(*carry, images).compile()
     fns = {"twin": Carry(twin, carry, images)}
     flops = {"twin": xla_flops(twin)}
-    train = optional_module("sgl_jax.train")
+    train = optional_module("sgl_jax.train") if ctx.real_steps else None
     if train is not None:
-        config = dataclasses.replace(Config(), model=cfg)
-        own = params.replace(variables=jax.tree.map(jnp.copy, params.variables))
-        state = train.create_train_state(own, config.train, stage=1)
-        batch = {k: jnp.asarray(v) for k, v in batch_np.items()}
-        key = jax.random.key(0)
-        stage1 = train.train_step_stage1.lower(state, batch, key, config).compile()
-        fns["stage1"] = Carry(stage1, (state,), batch, key)
+        stage1, fns["stage1"] = stage1_step(train, params, batch_np)
         flops["stage1"] = xla_flops(stage1)
-    else:
-        print(
-            "  sgl_jax.train cannot be imported yet: only the twin step is timed", file=sys.stderr
-        )
+    elif ctx.real_steps:
+        print("  sgl_jax.train cannot be imported: only the twin step is timed", file=sys.stderr)
     torch = torch_or_skip(ctx)
     if torch is not None:
         fns["torch"] = torch_train_fn(torch, cfg, batch_np)
@@ -431,9 +448,38 @@ def run_evaluate(ctx: Context, shape: Shape, frames: int) -> list[dict]:
     ]
 
 
+def shared_7scenes() -> Path:
+    """The real 7-Scenes samples beside the checkout (as tests/conftest.py finds them)."""
+    default = Path(__file__).resolve().parents[2] / "shared" / "data"
+    return Path(os.environ.get("SGL_SHARED_DATA", default)) / "7scenes"
+
+
 def run_pipeline(ctx: Context) -> list[dict]:
-    require("sgl_jax.data.pipeline")
-    raise Skip("data pipeline benchmark not wired yet")
+    """``make_batch`` frames/s on the real redkitchen sample (PNG decode, depth registration,
+    targets, augmentation) with the 7-Scenes paper preset's data config."""
+    pipeline = require("sgl_jax.data.pipeline")
+    from sgl_jax.data import open_scene
+
+    root = shared_7scenes()
+    if not (root / "redkitchen-sample").is_dir():
+        raise Skip(f"real 7-Scenes samples not found at {root}")
+    config = load_preset("7scenes", "paper")
+    frames = open_scene("redkitchen-sample", root, config=config.data).split("train")
+    batch = 2 if ctx.smoke else config.train.batch_size
+    steps = iter(range(10**6))
+    fn = lambda: pipeline.make_batch(frames, config.data, batch, 0, next(steps))  # noqa: E731
+    times = time_alternating({"jax": fn}, ctx.repeats)
+    return [
+        result(
+            f"data_pipeline/7scenes-redkitchen/b{batch}",
+            ctx,
+            times["jax"],
+            None,
+            None,
+            items=batch,
+            unit="ms per make_batch (single thread); items_per_s = frames/s",
+        )
+    ]
 
 
 def run_peak_rss(ctx: Context, shape: Shape, steps: int) -> list[dict]:

@@ -21,36 +21,11 @@ def main() -> None:
     args = parser.parse_args()
     configure_xla_for_cpu()
 
-    import dataclasses
-
-    import jax
-
-    from benchmarks.cases import (
-        Carry,
-        Shape,
-        jax_twin_step,
-        model_config,
-        optional_module,
-        random_params,
-        synthetic_batch,
-    )
-    from sgl_jax.config import Config
+    from benchmarks.cases import Shape, default_train_step, model_config, random_params
 
     shape = Shape(args.net, args.height, args.width, args.batch)
-    cfg = model_config(args.net, args.smoke)
-    params = random_params(cfg)
-    batch = {k: jax.numpy.asarray(v) for k, v in synthetic_batch(shape).items()}
-    train = optional_module("sgl_jax.train")
-    if train is not None:
-        config = dataclasses.replace(Config(), model=cfg)
-        state = train.create_train_state(params, config.train, stage=1)
-        key = jax.random.key(0)
-        step = Carry(train.train_step_stage1, (state,), batch, key, config)
-        name = "train_stage1"
-    else:
-        jitted, carry = jax_twin_step(params, batch["image"])
-        step = Carry(jitted, carry, batch["image"])
-        name = "train_twin"
+    params = random_params(model_config(args.net, args.smoke))
+    name, step = default_train_step(params, shape)
     for _ in range(args.steps):
         step()
     peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux

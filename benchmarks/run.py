@@ -80,7 +80,9 @@ def selected(name: str, patterns: list[str] | None) -> bool:
 
 
 def _fmt(value, spec: str) -> str:
-    return "-" if value is None else format(value, spec)
+    if value is None:
+        return format("-", f">{spec.split('.')[0]}")
+    return format(value, spec)
 
 
 def print_table(rows: list[dict], peak: dict) -> None:
@@ -121,6 +123,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--repeats", type=int, help="timed repeats per case (default 5, smoke 1)")
     parser.add_argument("--no-torch", action="store_true", help="do not time the PyTorch twin")
     parser.add_argument(
+        "--twin-only", action="store_true", help="train cases: time the twin step only"
+    )
+    parser.add_argument(
         "--no-xla-config", action="store_true", help="keep XLA's default flags (for comparisons)"
     )
     args = parser.parse_args(argv)
@@ -137,7 +142,13 @@ def main(argv: list[str] | None = None) -> dict:
     repeats = args.repeats or (1 if args.smoke else 5)
     load_start = timing.load_average()
     peak = timing.matmul_peak(256 if args.smoke else 4096, repeats=max(repeats, 3))
-    ctx = cases.Context(args.smoke, repeats, max(peak.values()), use_torch=not args.no_torch)
+    ctx = cases.Context(
+        args.smoke,
+        repeats,
+        max(peak.values()),
+        use_torch=not args.no_torch,
+        real_steps=not args.twin_only,
+    )
     rows, skipped = [], []
     started = time.perf_counter()
     for name, thunk in plan(args.smoke):
