@@ -542,15 +542,25 @@ def load_run(
 
 
 def open_test_frames(
-    name: str, data_root: str | Path | None, config: Config, skip_bad_frames: bool
+    name: str,
+    data_root: str | Path | None,
+    config: Config,
+    skip_bad_frames: bool,
+    poses: tuple[str, Sequence[str | Path]] = ("gt", ()),
 ) -> tuple[Any, Sequence]:
-    """(Scene, its test FrameList); a missing scene or test split is an EvaluationError."""
+    """(Scene, its test FrameList); a missing scene or test split is an EvaluationError.
+
+    ``poses``: ``("gt", ())`` keeps the dataset's poses, ``("pgt", files)`` evaluates against
+    pseudo ground-truth lists (:func:`sgl_jax.data.pgt.apply_pose_override`).
+    """
     from sgl_jax import data
+    from sgl_jax.data.pgt import apply_pose_override
 
     try:
         scene = data.open_scene(
             name, data_root, config=config.data, skip_bad_frames=skip_bad_frames
         )
+        scene = apply_pose_override(scene, *poses)
     except (FileNotFoundError, ValueError) as error:  # DataError is a ValueError
         raise EvaluationError(f"cannot open scene {name!r}: {error}") from error
     return scene, _frames_of(scene)

@@ -164,3 +164,23 @@ def test_pgt_matches_dsac_layout_names(tmp_path):
     poses = pgt.read_pose_list([tmp_path / "pgt.txt"])
     np.testing.assert_array_equal(out.cam_to_world, poses.cam_to_world)
     np.testing.assert_array_equal(out.K(2), [[530.0, 0, 16.5], [0, 530.0, 11.0], [0, 0, 1]])
+
+
+def test_evaluation_opens_test_frames_against_pgt(tmp_path):
+    from sgl_jax import evaluate
+    from sgl_jax.config import Config
+
+    scene_dir = tmp_path / "tiny"
+    scene_dir.mkdir()
+    write_seven_scenes(scene_dir)
+    T = random_cam_to_world(np.random.default_rng(5))
+    lines = [pgt_line(f"seq-02/frame-{i:06d}.color.png", T, 500.0) for i in range(2)]
+    (tmp_path / "test.txt").write_text("\n".join(lines) + "\n")
+    _, gt_frames = evaluate.open_test_frames("tiny", tmp_path, Config(), False)
+    _, frames = evaluate.open_test_frames(
+        "tiny", tmp_path, Config(), False, ("pgt", [tmp_path / "test.txt"])
+    )
+    assert frames.names == gt_frames.names
+    np.testing.assert_allclose(frames.cam_to_world[1], T, atol=1e-12)
+    assert not np.allclose(gt_frames.cam_to_world[1], T)
+    assert frames.K(0)[0, 0] == 500.0
