@@ -51,6 +51,17 @@ class Context:
     peak_gflops: float | None
     use_torch: bool
     real_steps: bool = True  # also time sgl_jax.train's steps (not only the twin step)
+    peak_size: int = 2048  # matmul timed in every alternation: the peak under the same load
+
+    def alternate(self, fns: dict[str, Callable[[], object]]) -> dict[str, list[float]]:
+        """:func:`time_alternating` of ``fns`` plus a fp32 NumPy matmul ("peak") in the loop."""
+        rng = np.random.default_rng(0)
+        a = rng.standard_normal((self.peak_size, self.peak_size), dtype=np.float32)
+        return time_alternating({**fns, "peak": lambda: a @ a}, self.repeats)
+
+    def peak_from(self, times: dict[str, list[float]]) -> float:
+        """GFLOP/s of the matmul timed beside the case (best repeat, as ``matmul_peak``)."""
+        return 2.0 * self.peak_size**3 / (min(times["peak"]) * 1e-3) / 1e9
 
 
 def require(name: str):
@@ -139,12 +150,15 @@ def result(
     flops: float | None,
     *,
     items: int = 1,
+    peak_gflops: float | None = None,
     **extra,
 ) -> dict:
-    """One row of the table/JSON; ``items`` frames or images per timed call."""
+    """One row of the table/JSON; ``items`` frames or images per timed call. ``peak_gflops``:
+    the matmul peak timed alternately with this case (else the run's start-up peak)."""
     jax_ms = median(jax_times)
     torch_ms = median(torch_times) if torch_times else None
     gflops = flops / (jax_ms * 1e-3) / 1e9 if flops else None
+    peak = peak_gflops or ctx.peak_gflops
     return {
         "name": name,
         "jax_ms": jax_ms,
@@ -152,7 +166,8 @@ def result(
         "speedup_vs_torch": torch_ms / jax_ms if torch_ms else None,
         "flops": flops,
         "gflops_per_s": gflops,
-        "fraction_of_matmul_peak": gflops / ctx.peak_gflops if gflops and ctx.peak_gflops else None,
+        "fraction_of_matmul_peak": gflops / peak if gflops and peak else None,
+        "matmul_peak_gflops": peak,
         "items_per_s": items * 1e3 / jax_ms,
         "jax_ms_min": min(jax_times),
         "torch_ms_min": min(torch_times) if torch_times else None,
@@ -288,7 +303,7 @@ def run_forward(ctx: Context, shape: Shape) -> list[dict]:
     torch = torch_or_skip(ctx)
     if torch is not None:
         fns["torch"] = torch_forward_fn(torch, cfg, images_np)
-    times = time_alternating(fns, ctx.repeats)
+    times = ctx.alternate(fns)
     return [
         result(
             f"forward/{shape.tag}",
@@ -297,6 +312,7 @@ def run_forward(ctx: Context, shape: Shape) -> list[dict]:
             times.get("torch"),
             xla_flops(compiled),
             items=shape.batch,
+            peak_gflops=ctx.peak_from(times),
             unit="ms per batch",
         )
     ]
@@ -322,7 +338,8 @@ def run_train(ctx: Context, shape: Shape) -> list[dict]:
     torch = torch_or_skip(ctx)
     if torch is not None:
         fns["torch"] = torch_train_fn(torch, cfg, batch_np)
-    times = time_alternating(fns, ctx.repeats)
+    times = ctx.alternate(fns)
+    peak = ctx.peak_from(times)
     rows = [
         result(
             f"train_twin/{shape.tag}",
@@ -331,6 +348,7 @@ def run_train(ctx: Context, shape: Shape) -> list[dict]:
             times.get("torch"),
             flops["twin"],
             items=shape.batch,
+            peak_gflops=peak,
             unit="ms per step",
             note="forward + L1 coords + BCE conf + Adam, same step in both frameworks",
         )
@@ -344,6 +362,7 @@ def run_train(ctx: Context, shape: Shape) -> list[dict]:
                 times.get("torch"),
                 flops["stage1"],
                 items=shape.batch,
+                peak_gflops=peak,
                 unit="ms per step",
                 note="sgl_jax.train.train_step_stage1 (full stage-1 loss, clip + AdamW); "
                 "torch column is the twin step",

@@ -98,7 +98,7 @@ def test_smoke_run_writes_the_documented_json(tmp_path):
     # XLA counts the convolutions plus a few elementwise ops (bias, ReLU, normalisation).
     assert convs <= forward["flops"] <= 1.2 * convs
     assert forward["fraction_of_matmul_peak"] == pytest.approx(
-        forward["gflops_per_s"] / max(report["meta"]["matmul_peak_gflops"].values())
+        forward["gflops_per_s"] / forward["matmul_peak_gflops"]
     )
     assert all(s["reason"] for s in report["skipped"])
 
