@@ -40,6 +40,11 @@ def main() -> None:
     for batch in (1, 4, 8):
         for dtype in ("bfloat16", "float32"):
             shape = Shape("paper", args.height, args.width, batch)
+            if time.perf_counter() - start > args.budget_s:
+                for kind in ("forward", "train"):
+                    name = f"{kind}/{dtype}/{shape.tag}"
+                    skipped.append({"name": name, "reason": "time budget spent"})
+                continue
             cfg = ModelConfig(dtype=dtype)
             params = random_params(cfg)
             images = jnp.asarray(synthetic_batch(shape)["image"])
