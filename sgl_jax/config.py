@@ -248,8 +248,14 @@ def from_dict(cls: type, data: dict) -> Any:
         default = getattr(cls(), field.name)
         if dataclasses.is_dataclass(default):
             value = from_dict(type(default), value)
+        elif isinstance(default, tuple):
+            value = _as_tuples(value)  # JSON has only lists; frozen configs hold tuples
         kwargs[field.name] = value
     return cls(**kwargs)
+
+
+def _as_tuples(value: Any) -> Any:
+    return tuple(_as_tuples(v) for v in value) if isinstance(value, list) else value
 
 
 def save_json(config: Any, path: str | Path) -> None:
