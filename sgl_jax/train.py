@@ -35,6 +35,7 @@ from sgl_jax import config as config_lib
 from sgl_jax import sharding as sharding_lib
 from sgl_jax.config import Config, TrainConfig
 from sgl_jax.data import augment, pipeline, synthetic, targets
+from sgl_jax.data.pgt import add_poses_argument, apply_pose_override
 from sgl_jax.data.records import LOG
 
 STAGES = (1, 2)
@@ -618,13 +619,19 @@ def prepare_scene(name: str, data_root: str | Path | None, progress: bool = True
 
 
 def dataset_of(name: str, scene: Any) -> str:
-    """The preset family of a scene: by name for the known scenes, else by its layout."""
+    """The preset family of a scene: by name for the known scenes, else by its layout.
+
+    DSAC*/ACE and COLMAP scenes take the 7-Scenes preset when their training frames carry
+    dense depth (an RGB-D capture) and the Cambridge one otherwise (SfM points only).
+    """
     if name == SYNTHETIC_SCENE:
         return "synthetic"
     if name in SEVEN_SCENES:
         return "7scenes"
     if name in CAMBRIDGE:
         return "cambridge"
+    if scene.layout in ("dsac", "colmap"):
+        return "7scenes" if scene.split("train").has_depth else "cambridge"
     return scene.layout
 
 
@@ -673,13 +680,14 @@ def main(argv: list[str] | None = None) -> int:
         help="config override, e.g. train.batch_size=8",
     )
     parser.add_argument("--no-eval", action="store_true", help="skip the test evaluation")
+    add_poses_argument(parser)
     args = parser.parse_args(argv)
 
     sharding_lib.maybe_initialize_distributed()
     preset = args.preset or ("cpu" if jax.default_backend() == "cpu" else "paper")
     workdir = Path(args.workdir or Path("runs") / Path(args.scene).name)
     try:
-        scene = prepare_scene(args.scene, args.data_root)
+        scene = apply_pose_override(prepare_scene(args.scene, args.data_root), *args.poses)
         config = run_config(
             dataset_of(args.scene, scene),
             workdir,

@@ -149,3 +149,23 @@ def test_scale_steps_keeps_the_preset_ratio_and_run_config_reads_saved_config(tm
     assert resumed.train.batch_size == 6 and resumed.train.seed == 3
     assert train.dataset_of("fire", None) == "7scenes"
     assert train.dataset_of("KingsCollege", None) == "cambridge"
+
+
+@pytest.mark.parametrize("with_depth, expected", [(True, "7scenes"), (False, "cambridge")])
+def test_own_scenes_pick_the_preset_by_their_depth(tmp_path, with_depth, expected):
+    from sgl_jax.data import dsac_layout, open_scene
+
+    K = np.array([[40.0, 0, 16], [0, 42.0, 12], [0, 0, 1]])
+    for split in ("train", "test"):
+        dsac_layout.write_frame(
+            tmp_path / "mine",
+            split,
+            "frame-000000",
+            np.eye(4),
+            K,
+            image=np.zeros((24, 32, 3), np.uint8),
+            depth_m=np.full((24, 32), 2.0, np.float32) if with_depth else None,
+        )
+    scene = open_scene("mine", tmp_path)
+    assert scene.layout == "dsac"
+    assert train.dataset_of("mine", scene) == expected
