@@ -353,19 +353,22 @@ def downsample_to_patches(
     ratio: np.ndarray,
     image_hw: tuple[int, int],
     pixel_scale: tuple[float, float] = (1.0, 1.0),
+    pixel_offset: tuple[float, float] = (0.0, 0.0),
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """At most one match per 8x8 patch of either image (the lowest ratio wins).
 
-    Pixels [M, 2] are scaled by ``pixel_scale`` (sx, sy) into the network's image of size
-    ``image_hw`` (H, W, multiples of 8); matches falling outside it are dropped. Returns
+    Pixels [M, 2] are mapped into the network's image of size ``image_hw`` (H, W, multiples of
+    8) as ``p * pixel_scale - pixel_offset`` ((sx, sy), (ox, oy); continuous pixel-centre
+    coordinates, so a resize by s followed by a crop of o pixels); matches falling outside it
+    are dropped. Returns
     patch_a [m], patch_b [m] int64 (row-major over the (H/8) x (W/8) patches), pixels_a
     [m, 2], pixels_b [m, 2] float32 (scaled) and ratio [m].
     """
     height, width = image_hw
     if height % PAPER_PATCH_SIZE or width % PAPER_PATCH_SIZE:
         raise ValueError(f"image_hw must be multiples of {PAPER_PATCH_SIZE}, got {image_hw}")
-    scale = np.asarray(pixel_scale, np.float32)
-    pa, pb = pixels_a * scale, pixels_b * scale
+    scale, offset = np.asarray(pixel_scale, np.float32), np.asarray(pixel_offset, np.float32)
+    pa, pb = pixels_a * scale - offset, pixels_b * scale - offset
 
     def patch_of(p: np.ndarray) -> np.ndarray:
         cells = np.floor(p / PAPER_PATCH_SIZE).astype(np.int64)
@@ -401,6 +404,7 @@ def bundle_tracks(
     image_hw: tuple[int, int],
     config: BundleConfig,
     pixel_scale: tuple[float, float] = (1.0, 1.0),
+    pixel_offset: tuple[float, float] = (0.0, 0.0),
 ) -> dict[str, np.ndarray]:
     """The fixed-shape match table of the bundle of frame ``query`` (host NumPy).
 
@@ -428,7 +432,7 @@ def bundle_tracks(
                 continue
             matches = table.pair_matches(int(bundle_index[s]), int(bundle_index[r]))
             patch_s, patch_r, px_s, px_r, ratio = downsample_to_patches(
-                *matches, image_hw, pixel_scale
+                *matches, image_hw, pixel_scale, pixel_offset
             )
             ends.append(np.stack([s * patches + patch_s, r * patches + patch_r], -1))
             pixels.append(np.stack([px_s, px_r], 1))
@@ -473,14 +477,17 @@ def bundle_batch(
     image_hw: tuple[int, int],
     config: BundleConfig,
     pixel_scale: tuple[float, float] = (1.0, 1.0),
+    pixel_offset: tuple[float, float] = (0.0, 0.0),
 ) -> dict[str, np.ndarray]:
     """:func:`bundle_tracks` of each query in ``frame_indices [B]``, stacked: bundle_index
     [B, n] int32, bundle_valid [B, n] bool, tracks [B, T, n] int32, track_pixels [B, T, n, 2]
     float32, track_mask [B, T, n] bool. Gather images/poses/K of ``bundle_index`` from the
-    data pipeline; ``pixel_scale`` maps the cached images' pixels to the network's."""
+    data pipeline; ``pixel_scale`` and ``pixel_offset`` map the cached images' pixels to the
+    network's (:func:`downsample_to_patches`)."""
     indices = np.asarray(frame_indices).reshape(-1)
     per_query = [
-        bundle_tracks(table, int(i), image_hw, config, pixel_scale) for i in indices.tolist()
+        bundle_tracks(table, int(i), image_hw, config, pixel_scale, pixel_offset)
+        for i in indices.tolist()
     ]
     return {name: np.stack([b[name] for b in per_query]) for name in per_query[0]}
 
@@ -521,10 +528,12 @@ def table_stats(
     image_hw: tuple[int, int],
     config: BundleConfig,
     pixel_scale: tuple[float, float] = (1.0, 1.0),
+    pixel_offset: tuple[float, float] = (0.0, 0.0),
 ) -> dict[str, float]:
     """Summary numbers of a scene's bundles (for logs and docs; builds every bundle once)."""
     counts = np.diff(table.offsets)
-    batch = bundle_batch(np.arange(len(table.names)), table, image_hw, config, pixel_scale)
+    indices = np.arange(len(table.names))
+    batch = bundle_batch(indices, table, image_hw, config, pixel_scale, pixel_offset)
     lengths = batch["track_mask"].sum(-1)  # [N, T]
     tracks = (lengths >= 2).sum(-1)
     return {

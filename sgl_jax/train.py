@@ -319,6 +319,8 @@ class BundleBatches:
     stage-1 order (``pipeline.batch_indices``), each with its bundle (``bundles.bundle_batch``),
     and the un-augmented examples of every bundle image (the cached SIFT matches live in the
     unwarped images). Arrays are ``[B, n, ...]`` plus the match tables ``[B, T, n, ...]``.
+    ``pixel_scale`` and ``pixel_offset`` map a cached match pixel p to ``p * scale - offset``
+    in the example (:func:`bundles.downsample_to_patches`).
     """
 
     def __init__(
@@ -333,10 +335,15 @@ class BundleBatches:
                 f"bundle table has images of several sizes {source_hw.tolist()}; the stage-2 "
                 "batch maps match pixels with one scale"
             )
-        # The un-augmented example is a resize (aspect kept) plus a centre crop; matches are
-        # moved by the scale only (the crop is 0 for the presets' sizes).
-        scale = max(width / source_hw[0][1], height / source_hw[0][0])
-        self.pixel_scale = (scale, scale)
+        # Matches move like the un-augmented example's pixels: its resize (aspect kept) and
+        # centre crop, i.e. the affine of ``augment.sample_warp`` without rng. That affine
+        # depends on the two sizes only (not on K or the pose), so any camera gives it.
+        source_wh = (int(source_hw[0][1]), int(source_hw[0][0]))
+        affine = augment.sample_warp(
+            None, np.eye(3), np.eye(4), source_wh, (width, height), config.data
+        ).affine
+        self.pixel_scale = (float(affine[0, 0]), float(affine[1, 1]))
+        self.pixel_offset = (float(-affine[0, 2]), float(-affine[1, 2]))
         self._example = functools.lru_cache(maxsize=cache_size)(self._load_example)
 
     def _load_example(self, index: int) -> dict[str, np.ndarray]:
@@ -346,7 +353,12 @@ class BundleBatches:
         train = self.config.train
         anchors = pipeline.batch_indices(len(self.frames), train.batch_size, train.seed, step)
         out = bundles.bundle_batch(
-            anchors, self.table, self.image_hw, self.config.bundle, self.pixel_scale
+            anchors,
+            self.table,
+            self.image_hw,
+            self.config.bundle,
+            self.pixel_scale,
+            self.pixel_offset,
         )
         B, n = out["bundle_index"].shape
         examples = [self._example(int(i)) for i in out["bundle_index"].reshape(-1)]

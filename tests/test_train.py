@@ -169,3 +169,66 @@ def test_own_scenes_pick_the_preset_by_their_depth(tmp_path, with_depth, expecte
     scene = open_scene("mine", tmp_path)
     assert scene.layout == "dsac"
     assert train.dataset_of("mine", scene) == expected
+
+
+def _matchless_table(frames) -> bundles.BundleTable:
+    """A bundle table of ``frames`` without neighbours or matches (only the image sizes)."""
+    n, (height, width) = len(frames), frames[0].image.shape[:2]
+    return bundles.BundleTable(
+        names=tuple(frames.names),
+        neighbours=np.full((n, 1), -1, np.int32),
+        image_hw=np.tile([height, width], (n, 1)),
+        pairs=np.zeros((0, 2), np.int32),
+        offsets=np.zeros(1, np.int64),
+        pixels_a=np.zeros((0, 2), np.float32),
+        pixels_b=np.zeros((0, 2), np.float32),
+        ratio=np.zeros(0, np.float32),
+    )
+
+
+def test_bundle_batches_map_match_pixels_onto_the_cropped_example(tiny):
+    """64x48 frames into a 40x24 example: resize by 0.625 to 40x30, centre crop of 3 rows. A
+    source pixel mapped like a match lands where the example's camera sees its scene point,
+    and the example's target there is that point (to a fraction of a pixel's footprint)."""
+    scene, config, _ = tiny
+    frames = scene.split("train")
+    config = dataclasses.replace(
+        config, data=dataclasses.replace(config.data, image_height=24, image_width=40)
+    )
+    make = train.BundleBatches(frames, _matchless_table(frames), config)
+    np.testing.assert_allclose(make.pixel_scale, (0.625, 0.625))
+    np.testing.assert_allclose(make.pixel_offset, (0.0, 3.0))
+
+    frame = frames[1]
+    example = pipeline.frame_example(frame, config.data, None)
+    rows, cols = np.nonzero(frame.depth > 0)
+    source = np.stack([cols, rows], -1) + 0.5  # pixel centres, as SIFT matches are stored
+    depth = frame.depth[rows, cols].astype(np.float64)
+    rays = np.linalg.solve(frame.K, np.c_[source, np.ones(len(source))].T).T
+    world = (frame.cam_to_world @ np.c_[rays * depth[:, None], np.ones(len(rays))].T).T[:, :3]
+
+    def mapped(offset):
+        return source * np.asarray(make.pixel_scale) - np.asarray(offset)
+
+    pixels = mapped(make.pixel_offset)
+    inside = np.all((pixels >= 0) & (pixels < (40, 24)), axis=1)
+    assert inside.mean() > 0.5
+    world_to_cam = np.linalg.inv(example["cam_to_world"].astype(np.float64))
+    cam = (world_to_cam @ np.c_[world, np.ones(len(world))].T).T[:, :3]
+    projected = (example["K"].astype(np.float64) @ cam.T).T
+    projected = projected[:, :2] / projected[:, 2:]
+    np.testing.assert_allclose(projected[inside], pixels[inside], atol=1e-3)
+
+    footprint = cam[:, 2] / example["K"][0, 0]  # metres per example pixel at the point
+
+    def target_error(pixels):
+        ok = np.all((pixels >= 0) & (pixels < (40, 24)), axis=1)
+        col, row = np.floor(pixels[ok]).astype(int).T
+        channel = (row % 8) * 8 + col % 8
+        target = example["coords"][row // 8, col // 8, channel]
+        valid = example["valid"][row // 8, col // 8, channel]
+        error = np.linalg.norm(target - world[ok], axis=1) / footprint[ok]
+        return np.median(error[valid])
+
+    assert target_error(pixels) < 0.75
+    assert target_error(mapped((0.0, 0.0))) > 2.0  # the crop ignored: rows 3 px off
