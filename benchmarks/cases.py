@@ -371,11 +371,98 @@ def run_train(ctx: Context, shape: Shape) -> list[dict]:
     return rows
 
 
+def stage2_shape(smoke: bool) -> Shape:
+    """The stage-2 case: the synthetic CPU preset's net, frame size and batch (smoke: tiny)."""
+    if smoke:
+        return Shape("cpu", 32, 48, 2)
+    preset = load_preset("synthetic", "cpu")
+    return Shape("cpu", preset.data.image_height, preset.data.image_width, preset.train.batch_size)
+
+
+def stage2_config(shape: Shape, smoke: bool) -> Config:
+    """The synthetic CPU preset at ``shape`` (net, size, batch), with a short stage 1 at a
+    constant rate so that a few steps give RANSAC poses (as tests/test_train.py does)."""
+    preset = load_preset("synthetic", "cpu")
+    data = dataclasses.replace(
+        preset.data, image_height=shape.height, image_width=shape.width, augment=False
+    )
+    train = dataclasses.replace(
+        preset.train,
+        batch_size=shape.batch,
+        stage1_steps=STAGE2_WARM_STEPS,
+        warmup_steps=0,
+        stage2_warmup_steps=0,
+    )
+    bundle = dataclasses.replace(preset.bundle, min_matches=8) if smoke else preset.bundle
+    model_cfg = model_config(shape.net, smoke)
+    return dataclasses.replace(preset, model=model_cfg, data=data, train=train, bundle=bundle)
+
+
+STAGE2_WARM_STEPS = 8  # stage-1 steps before the timed stage-2 steps
+STAGE2_SCENE_FRAMES = 8  # training frames of the benchmark's synthetic scene
+
+
 def run_train_stage2(ctx: Context, shape: Shape) -> list[dict]:
+    """``sgl_jax.train.train_step_stage2`` on bundles of a synthetic scene rendered at
+    ``shape``'s size into a temporary directory: bundle table (SIFT matches), ``BundleBatches``,
+    a state after a few stage-1 steps (random coordinates give no RANSAC pose), then the
+    timed step (forward, host RANSAC, loss/grad/update). No PyTorch counterpart."""
+    import tempfile
+
     train = require("sgl_jax.train")
-    if not hasattr(train, "train_step_stage2"):
-        raise Skip("sgl_jax.train.train_step_stage2 does not exist yet")
-    raise Skip("stage-2 step benchmark not wired yet (needs bundles from sgl_jax.bundles)")
+    from sgl_jax import bundles
+    from sgl_jax.data import open_scene, pipeline, synthetic, targets
+
+    config = stage2_config(shape, ctx.smoke)
+    scene_config = synthetic.SyntheticSceneConfig(
+        width=shape.width,
+        height=shape.height,
+        train_sequences=1,
+        train_frames=STAGE2_SCENE_FRAMES,
+        test_sequences=1,
+        test_frames=1,
+    )
+    with tempfile.TemporaryDirectory(prefix="sgl-bench-stage2-") as root:
+        synthetic.make_scene(f"{root}/scene", scene_config, seed=0, workers=1, progress=False)
+        frames = open_scene(f"{root}/scene").split("train")
+        table = bundles.build_bundle_table(
+            frames, f"{root}/cache", config.bundle, config.train.bundle_size
+        )
+        batch_np = train.BundleBatches(frames, table, config)(0)
+        stage1_batch = pipeline.make_batch(frames, config.data, shape.batch, seed=0, step=0)
+        center = targets.mean_scene_coordinate(frames)
+    params = random_params(config.model).replace(scene_center=jnp.asarray(center, jnp.float32))
+    state = train.create_train_state(params, config.train, stage=1)
+    for step in range(STAGE2_WARM_STEPS):
+        key = train.step_key(config.train.seed, step)
+        state, _ = train.train_step_stage1(state, stage1_batch, key, config)
+    state = train.start_stage(state, config.train, 2)
+    batch = {k: jnp.asarray(v) for k, v in batch_np.items()}
+    step = Carry(train.train_step_stage2, (state,), batch, jax.random.key(0), config)
+    last = {}
+
+    def run():
+        last["metrics"] = step()[1]
+
+    times = ctx.alternate({"jax": run})
+    bundle_size = batch_np["image"].shape[1]
+    return [
+        result(
+            f"train_stage2/{shape.tag}/n{bundle_size}",
+            ctx,
+            times["jax"],
+            None,
+            None,
+            items=shape.batch * bundle_size,
+            peak_gflops=ctx.peak_from(times),
+            unit="ms per step; items_per_s = images/s (batch x bundle size)",
+            note="sgl_jax.train.train_step_stage2 on a synthetic scene's bundles, including "
+            f"the host OpenCV PnP+RANSAC of every bundle image (stage2_pnp="
+            f"{config.train.stage2_pnp!r}); no PyTorch counterpart",
+            pnp_success_frac=float(last["metrics"]["pnp_success_frac"]),
+            tracks_per_bundle=float((batch_np["track_mask"].sum(-1) >= 2).sum(-1).mean()),
+        )
+    ]
 
 
 def pnp_problem(n: int, outlier_fraction: float, seed: int = 0):

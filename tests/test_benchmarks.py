@@ -83,10 +83,13 @@ def test_smoke_run_writes_the_documented_json(tmp_path):
 
     # The backend of this test process is already up, so the XLA flags cannot apply anyway.
     argv = ["--smoke", "--no-xla-config", "--json", str(out), "--cases", "forward/*", "train/*"]
-    report = run.main(argv + ["pnp*"])
+    report = run.main(argv + ["pnp*", "train_stage2*"])
     assert json.loads(out.read_text()) == json.loads(json.dumps(report))
     by_name = {c["name"]: c for c in report["cases"]}
     assert {"forward/cpu/32x48/b1", "train_twin/cpu/32x48/b2"} <= set(by_name)
+    stage2 = by_name["train_stage2/cpu/32x48/b2/n3"]
+    assert stage2["torch_ms"] is None
+    assert stage2["items_per_s"] == pytest.approx(2 * 3 * 1e3 / stage2["jax_ms"])
     for case in report["cases"]:
         for key in ("jax_ms", "torch_ms", "speedup_vs_torch", "flops", "gflops_per_s"):
             assert key in case
