@@ -55,9 +55,8 @@ def plan(smoke: bool):
     entries = [(f"forward/{s.tag}", partial(cases.run_forward, shape=s)) for s in fwd]
     for s in train:
         entries.append((f"train/{s.tag}", partial(cases.run_train, shape=s)))
-    entries.append(
-        (f"train_stage2/{train[0].tag}", partial(cases.run_train_stage2, shape=train[0]))
-    )
+    stage2 = cases.stage2_shape(smoke)
+    entries.append((f"train_stage2/{stage2.tag}", partial(cases.run_train_stage2, shape=stage2)))
     for fraction in (0.3, 0.7):
         entries.append(
             (f"pnp_ransac/{fraction}", partial(cases.run_pnp, outlier_fraction=fraction))
