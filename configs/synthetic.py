@@ -15,7 +15,7 @@ def get_config(preset: str = "cpu") -> Config:
         selection=SelectionConfig(alpha=0.3),
         # Photometric augmentation only: the test sequence's lamp combination is in no training
         # sequence, and the geometric part (scale/rotation) slowed convergence too much here.
-        # Measured at 600-800 stage-1 steps in docs/readme/training.md.
+        # Measured at 600-800 stage-1 steps in docs/USAGE.md.
         data=DataConfig(
             image_height=120,
             image_width=160,

@@ -3,7 +3,7 @@ L_BA, L_all of the paper's section "Bundle Adjustment Training").
 
 Every function is pure, jit- and vmap-able and works on fixed shapes with masks. Per-image
 functions take one image's arrays; ``batch_*`` / :func:`stage1_loss` vmap them over a batch and
-average over images. Interpretations of the paper are listed in ``docs/design/losses.md``.
+average over images. Interpretations of the paper are listed in ``docs/DESIGN.md``.
 
 Shapes (one image, ``h = H / 8``, ``w = W / 8``): ``coords [h, w, 3]`` predicted world point per
 patch, ``conf [h, w, 64]`` per-pixel confidence, ``coords_gt [h, w, 64, 3]`` and

@@ -5,7 +5,7 @@ world-to-camera pose (R, t) is a differentiable function of the predicted scene 
 OpenCV RANSAC (``sgl_jax.pnp``, on the host) supplies the start pose and the inlier set; both
 are constants here. The steps are unrolled (``lax.fori_loop`` with a static trip count, i.e. a
 scan), so reverse-mode gradients flow through every step. Interpretation notes:
-``docs/design/losses.md``.
+``docs/DESIGN.md``.
 """
 
 from __future__ import annotations

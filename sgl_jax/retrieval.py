@@ -5,7 +5,7 @@ geometry it reads (:class:`ViewGeometry`: poses, intrinsics, a coarse depth grid
 pose- and depth-based co-visibility graph (:class:`CoVisibilityRetrieval`): a grid of pixels of
 image a is back-projected at its depth, projected into image b and counted when it lands inside
 b, in front of it and (where b has depth) at b's depth. The paper uses HOW (image retrieval);
-any callable with the same signature replaces the default (see ``docs/design/bundles.md``).
+any callable with the same signature replaces the default (see ``docs/DESIGN.md``).
 """
 
 from __future__ import annotations

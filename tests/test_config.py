@@ -13,7 +13,8 @@ def test_presets_load(dataset, preset):
     config = cfg.load_preset(dataset, preset)
     assert config.dataset == dataset
     assert config.loss.beta == 100.0 and config.loss.gamma == 0.25
-    assert 0.7 <= config.selection.alpha <= 0.95
+    if preset == "paper":  # the paper's range; the CPU demo's lower alpha is a measured choice
+        assert 0.7 <= config.selection.alpha <= 0.95
     assert config.model.patch_size == 8
 
 
