@@ -15,6 +15,7 @@ import pytest
 
 from sgl_jax import bundles, geometry, retrieval
 from sgl_jax.config import BundleConfig
+from sgl_jax.data import Frame
 
 HEIGHT, WIDTH = 240, 320
 TEXTURE_PX = 1024
@@ -25,19 +26,6 @@ K = geometry.intrinsics(300.0, 310.0, 161.0, 118.5)
 # strongly, view 2 (a pure shift) partly, view 3 not at all.
 CENTRES = [(2.0, 2.5), (2.3, 2.6), (3.2, 2.5), (4.6, 4.6)]
 ROTATIONS = [(0.0, 0.0, 0.0), (0.06, -0.04, 0.2), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)]
-
-
-@dataclasses.dataclass(frozen=True)
-class Frame:
-    """The data contract's Frame (sgl_jax.data's may not exist yet)."""
-
-    image: np.ndarray
-    K: np.ndarray
-    cam_to_world: np.ndarray
-    depth: np.ndarray | None
-    name: str
-    sparse_pixels: np.ndarray | None = None
-    sparse_points: np.ndarray | None = None
 
 
 class CountingFrames:
