@@ -84,6 +84,8 @@ class LossConfig:
     sigma_px: float = 4.0  # width of the confidence target exp(-(r_k / sigma)^2)
     confidence_weight: float = 1.0
     coord_clamp_m: float = 1.0  # robust clamp of the coordinate loss
+    # Soft-min temperature (m) over the patch's targets; 0 = the hard nearest target.
+    coord_softmin_m: float = 0.0
     repro_clamp_px: float = 50.0  # DSAC*-style bound on reprojection errors
     min_depth_m: float = 0.1
     max_depth_m: float = 1000.0

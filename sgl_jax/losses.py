@@ -114,10 +114,28 @@ def patch_reprojection_errors(coords: Array, K: Array, cam_to_world: Array) -> t
 # ----------------------------------------------------------------------------- stage-1 terms
 
 
+def softmin_target_loss(
+    coords: Array, coords_gt: Array, valid: Array, temperature_m: float, clamp_m: float
+) -> Array:
+    """Per-patch loss [h, w]: soft-clamped distances to the patch's valid targets, averaged
+    with constant weights softmax(-d_k / temperature_m) (a soft-min; shapes as in
+    :func:`nearest_target_error`). Patches without a target give 0."""
+    targets = jnp.where(valid[..., None], coords_gt, 0.0)
+    dist = safe_norm(coords[:, :, None, :] - targets)
+    logits = jnp.where(valid, -jax.lax.stop_gradient(dist) / temperature_m, -jnp.inf)
+    weights = jax.nn.softmax(jnp.where(jnp.any(valid, -1, keepdims=True), logits, 0.0), axis=-1)
+    return jnp.sum(jnp.where(valid, weights * soft_clamp(dist, clamp_m), 0.0), axis=-1)
+
+
 def _coordinate_terms(coords, coords_gt, valid, config: LossConfig):
     err, has_target = nearest_target_error(coords, coords_gt, valid)
-    loss = masked_mean(soft_clamp(err, config.coord_clamp_m), has_target)
-    return loss, err, has_target
+    if config.coord_softmin_m > 0:
+        per_patch = softmin_target_loss(
+            coords, coords_gt, valid, config.coord_softmin_m, config.coord_clamp_m
+        )
+    else:
+        per_patch = soft_clamp(err, config.coord_clamp_m)
+    return masked_mean(per_patch, has_target), err, has_target
 
 
 def _reprojection_terms(coords, K, cam_to_world, config: LossConfig):
@@ -210,6 +228,7 @@ def _stage1_image(coords, conf, coords_gt, valid, K, cam_to_world, has_depth, co
     coord_loss, coord_err, has_target = _coordinate_terms(coords, coords_gt, valid, config)
     repro_loss, errors, nearest, repro_ok = _reprojection_terms(coords, K, cam_to_world, config)
     conf_loss = _confidence_terms(conf, errors, config)
+    keypoint_err = _take_channel(errors, jnp.argmax(conf, axis=-1))
     use_depth = jnp.logical_and(has_depth, config.use_depth)
     scene_loss = jnp.where(use_depth, coord_loss, repro_loss)
     return {
@@ -222,6 +241,8 @@ def _stage1_image(coords, conf, coords_gt, valid, K, cam_to_world, has_depth, co
         "coord_mask": jnp.logical_and(has_target, has_depth),
         "repro_inlier": nearest < config.metric_inlier_px,
         "repro_valid": repro_ok,
+        "keypoint_px": keypoint_err,
+        "keypoint_gap_px": keypoint_err - nearest,
     }
 
 
@@ -274,6 +295,8 @@ def stage1_loss(
         "repro_inlier_frac": jnp.mean(terms["repro_inlier"].astype(dtype)),
         "repro_valid_frac": jnp.mean(terms["repro_valid"].astype(dtype)),
         "depth_frac": jnp.mean(use_depth.astype(dtype)),
+        "keypoint_px_median": masked_median(terms["keypoint_px"], terms["repro_inlier"]),
+        "keypoint_gap_px_median": masked_median(terms["keypoint_gap_px"], terms["repro_inlier"]),
     }
     return loss, metrics
 

@@ -110,15 +110,57 @@ def test_coordinate_loss_exact_prediction_is_zero_with_finite_gradient():
     assert np.all(np.isfinite(g))
 
 
+def test_softmin_coordinate_loss_matches_numpy_and_spans_nearest_to_mean():
+    rng = np.random.default_rng(7)
+    coords = rng.normal(size=(H, W, 3))
+    coords_gt = coords[:, :, None, :] + rng.normal(scale=0.3, size=(H, W, 64, 3))
+    valid = rng.random((H, W, 64)) < 0.4
+    valid[1, 1] = False
+    coords_gt[~valid] = np.nan
+    cfg = dataclasses.replace(CFG, coord_softmin_m=0.1)
+    total, count, grad = 0.0, 0, np.zeros_like(coords)
+    for v in range(H):
+        for u in range(W):
+            if not valid[v, u].any():
+                continue
+            ks = np.flatnonzero(valid[v, u])
+            d = np.linalg.norm(coords[v, u] - coords_gt[v, u, ks], axis=-1)
+            w = np.exp(-(d - d.min()) / cfg.coord_softmin_m)
+            w /= w.sum()  # constant weights: no gradient through the softmax
+            total += sum(
+                wi * _soft_clamp_np(di, cfg.coord_clamp_m) for wi, di in zip(w, d, strict=True)
+            )
+            count += 1
+            for wi, di, k in zip(w, d, ks, strict=True):
+                slope = 1.0 if di <= cfg.coord_clamp_m else 0.5 * np.sqrt(cfg.coord_clamp_m / di)
+                grad[v, u] += wi * slope * (coords[v, u] - coords_gt[v, u, k]) / di
+    args = (jnp.float32(coords), jnp.float32(coords_gt), jnp.asarray(valid))
+    value, g = jax.jit(jax.value_and_grad(lambda c, *a: coordinate_loss(c, *a, cfg)))(*args)
+    np.testing.assert_allclose(value, total / count, rtol=1e-5)
+    np.testing.assert_allclose(g, grad / count, rtol=1e-4, atol=1e-6)
+    assert np.all(np.asarray(g[1, 1]) == 0.0)
+    # A cold soft-min is the hard nearest target; a hot one the mean over the valid targets.
+    cold = coordinate_loss(*args, dataclasses.replace(CFG, coord_softmin_m=1e-5))
+    np.testing.assert_allclose(cold, coordinate_loss(*args, CFG), rtol=1e-5)
+    hot = coordinate_loss(*args, dataclasses.replace(CFG, coord_softmin_m=1e4))
+    d = np.linalg.norm(coords[:, :, None] - np.where(valid[..., None], coords_gt, 0), axis=-1)
+    per_patch = np.where(d <= CFG.coord_clamp_m, d, np.sqrt(CFG.coord_clamp_m * d))
+    mean = [
+        per_patch[v, u][valid[v, u]].mean() for v in range(H) for u in range(W) if valid[v, u].any()
+    ]
+    np.testing.assert_allclose(hot, np.mean(mean), rtol=1e-4)
+
+
 def _numpy_reprojection_and_confidence(coords, conf, K, R, t, cfg):
     centres = _pixel_centres_np()
-    repro, bce, nearest_all = [], [], np.zeros((H, W))
+    repro, bce, nearest_all, keypoint_all = [], [], np.zeros((H, W)), np.zeros((H, W))
     for v in range(H):
         for u in range(W):
             p, x = _project_np(K, R, t, coords[v, u])
             r = np.linalg.norm(p[None] - centres[v, u], axis=-1)
             nearest = r.min()
             nearest_all[v, u] = nearest
+            keypoint_all[v, u] = r[np.argmax(conf[v, u])]
             if cfg.min_depth_m <= x[2] <= cfg.max_depth_m and nearest < cfg.repro_clamp_px:
                 repro.append(_soft_clamp_np(nearest, cfg.repro_soft_clamp_px))
             else:
@@ -127,7 +169,7 @@ def _numpy_reprojection_and_confidence(coords, conf, K, R, t, cfg):
             target = np.exp(-((r / cfg.sigma_px) ** 2))
             p_c = np.clip(conf[v, u], cfg.confidence_eps, 1 - cfg.confidence_eps)
             bce.append(np.mean(-(target * np.log(p_c) + (1 - target) * np.log(1 - p_c))))
-    return np.mean(repro), np.mean(bce), nearest_all
+    return np.mean(repro), np.mean(bce), (nearest_all, keypoint_all)
 
 
 def _mixed_prediction(rng, K, R, t):
@@ -198,7 +240,9 @@ def test_stage1_loss_combines_per_image_terms_and_metrics():
     pred = (jnp.float32(coords), jnp.float32(conf))
     loss, metrics = jax.jit(lambda p, b: stage1_loss(p, b, CFG))(pred, batch)
     repro0, bce0, _ = _numpy_reprojection_and_confidence(coords[0], conf[0], K, R, t, CFG)
-    _, bce1, nearest1 = _numpy_reprojection_and_confidence(coords[1], conf[1], K, R, t, CFG)
+    _, bce1, (nearest1, keypoint1) = _numpy_reprojection_and_confidence(
+        coords[1], conf[1], K, R, t, CFG
+    )
     coord1 = float(coordinate_loss(pred[0][1], batch["coords"][1], batch["valid"][1], CFG))
     expected = 0.5 * (repro0 + CFG.confidence_weight * bce0 + coord1 + bce1)
     np.testing.assert_allclose(loss, expected, rtol=1e-4)
@@ -211,9 +255,21 @@ def test_stage1_loss_combines_per_image_terms_and_metrics():
     np.testing.assert_allclose(metrics["coord_err_cm_mean"], 100 * err.mean(), rtol=1e-5)
     lower_median = np.sort(err)[(len(err) - 1) // 2]
     np.testing.assert_allclose(metrics["coord_err_cm_median"], 100 * lower_median, rtol=1e-5)
-    _, _, nearest0 = _numpy_reprojection_and_confidence(coords[0], conf[0], K, R, t, CFG)
-    inliers = np.concatenate([nearest0.ravel(), nearest1.ravel()]) < CFG.metric_inlier_px
+    _, _, (nearest0, keypoint0) = _numpy_reprojection_and_confidence(
+        coords[0], conf[0], K, R, t, CFG
+    )
+    nearest = np.concatenate([nearest0.ravel(), nearest1.ravel()])
+    inliers = nearest < CFG.metric_inlier_px
     np.testing.assert_allclose(metrics["repro_inlier_frac"], inliers.mean(), rtol=1e-6)
+    # The keypoint metrics: error at the argmax-confidence pixel, and its excess over the
+    # nearest pixel, as lower medians over the inlier patches.
+    keypoint = np.concatenate([keypoint0.ravel(), keypoint1.ravel()])
+    for key, values in (
+        ("keypoint_px_median", keypoint),
+        ("keypoint_gap_px_median", keypoint - nearest),
+    ):
+        expected_median = np.sort(values[inliers])[(inliers.sum() - 1) // 2]
+        np.testing.assert_allclose(metrics[key], expected_median, rtol=1e-4, atol=1e-5)
     assert float(metrics["depth_frac"]) == 0.5
     # The same loss with the mapping form of pred, and without depth everywhere.
     loss_map, _ = stage1_loss({"coords": pred[0], "conf": pred[1]}, batch, CFG)
