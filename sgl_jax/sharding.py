@@ -29,23 +29,28 @@ def maybe_initialize_distributed(environ: Mapping[str, str] | None = None) -> bo
     any other JAX computation.
     """
     environ = os.environ if environ is None else environ
-    if environ.get("JAX_COORDINATOR_ADDRESS"):
+    explicit = bool(environ.get("JAX_COORDINATOR_ADDRESS"))
+    if explicit:
         missing = [k for k in ("JAX_NUM_PROCESSES", "JAX_PROCESS_ID") if k not in environ]
         if missing:
             raise ValueError(
                 f"JAX_COORDINATOR_ADDRESS is set but {missing} are not; set all three to start "
                 "a multi-host run, or unset it for a single process"
             )
+    elif environ.get("SGL_DISTRIBUTED", "0").lower() not in ("1", "true", "yes"):
+        return False
+    # CPU processes exchange their all-reduces through Gloo (XLA:CPU has no default); GPU and
+    # TPU backends ignore the setting.
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    if explicit:
         jax.distributed.initialize(
             coordinator_address=environ["JAX_COORDINATOR_ADDRESS"],
             num_processes=int(environ["JAX_NUM_PROCESSES"]),
             process_id=int(environ["JAX_PROCESS_ID"]),
         )
-        return True
-    if environ.get("SGL_DISTRIBUTED", "0").lower() in ("1", "true", "yes"):
+    else:
         jax.distributed.initialize()
-        return True
-    return False
+    return True
 
 
 def make_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:

@@ -1,8 +1,10 @@
-"""Data parallelism: a stage-1 step sharded over two (forced host) devices gives the
-single-device result; batch placement and the multi-host switch reject bad input."""
+"""Data parallelism: a stage-1 step sharded over two (forced host) devices, or over two
+processes of a ``jax.distributed`` cluster, gives the single-device result; batch placement
+and the multi-host switch reject bad input."""
 
 import json
 import os
+import socket
 import subprocess
 import sys
 import textwrap
@@ -13,14 +15,12 @@ import pytest
 
 from sgl_jax import sharding
 
-# Runs in a fresh process: the device count is fixed when JAX starts.
-_SHARDED_VS_SINGLE = textwrap.dedent(
+_SETUP = textwrap.dedent(
     """
-    import json, jax, numpy as np
+    import json, sys, jax, numpy as np
     from sgl_jax import model, sharding, train
     from sgl_jax.config import Config, ModelConfig, TrainConfig
 
-    assert jax.device_count() == 2, jax.devices()
     config = Config(
         model=ModelConfig(width=0.125, spatial_layers=2),
         train=TrainConfig(batch_size=4, stage1_steps=4, learning_rate=1e-3, warmup_steps=0),
@@ -42,7 +42,7 @@ _SHARDED_VS_SINGLE = textwrap.dedent(
         params = model.init_params(jax.random.PRNGKey(1), config.model)
         state = train.create_train_state(params, config.train)
         if mesh is None:
-            device = jax.devices()[0]
+            device = jax.local_devices()[0]
             state = jax.device_put(state, device)
             placed = jax.device_put(batch, device)
         else:
@@ -53,7 +53,13 @@ _SHARDED_VS_SINGLE = textwrap.dedent(
                 state, placed, train.step_key(0, step), config
             )
         return state, metrics
+    """
+)
 
+# Runs in a fresh process: the device count is fixed when JAX starts.
+_SHARDED_VS_SINGLE = _SETUP + textwrap.dedent(
+    """
+    assert jax.device_count() == 2, jax.devices()
     single, m1 = run(None)
     mesh = sharding.make_mesh()
     try:
@@ -102,6 +108,65 @@ def test_sharded_step_equals_single_device_step():
     assert result["max_param_change"] > 1e-4
     assert result["max_param_diff"] < 1e-5
     np.testing.assert_allclose(result["loss"][0], result["loss"][1], rtol=1e-5)
+
+
+# One of two processes of a jax.distributed cluster (one CPU device each), or (no coordinator
+# in the environment) the single-device reference; both save the params after two steps.
+_PROCESS = _SETUP + textwrap.dedent(
+    """
+    distributed = sharding.maybe_initialize_distributed()
+    state, metrics = run(sharding.make_mesh() if distributed else None)
+    leaves = jax.tree_util.tree_leaves(state.params.variables)
+    np.savez(sys.argv[1], *[np.asarray(x.addressable_data(0)) for x in leaves])
+    print(json.dumps(dict(processes=jax.process_count(), devices=jax.device_count(),
+                          loss=float(metrics["loss"]))))
+    """
+)
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("localhost", 0))
+        return sock.getsockname()[1]
+
+
+def test_two_process_step_equals_single_device_step(tmp_path):
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env.pop("XLA_FLAGS", None)
+    cluster = dict(JAX_COORDINATOR_ADDRESS=f"localhost:{_free_port()}", JAX_NUM_PROCESSES="2")
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", _PROCESS, str(tmp_path / f"process{i}.npz")],
+            env=dict(env, **cluster, JAX_PROCESS_ID=str(i)),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    reference = subprocess.run(
+        [sys.executable, "-c", _PROCESS, str(tmp_path / "single.npz")],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    outputs = [proc.communicate(timeout=300) for proc in procs]
+    for proc, (_, err) in zip(procs, outputs, strict=True):
+        assert proc.returncode == 0, err[-3000:]
+    assert reference.returncode == 0, reference.stderr[-3000:]
+    results = [json.loads(out.strip().splitlines()[-1]) for out, _ in outputs]
+    single = json.loads(reference.stdout.strip().splitlines()[-1])
+    assert [r["processes"] for r in results] == [2, 2] and single["processes"] == 1
+    assert [r["devices"] for r in results] == [2, 2]
+    for result in results:
+        np.testing.assert_allclose(result["loss"], single["loss"], rtol=1e-5)
+    expected = np.load(tmp_path / "single.npz")
+    for i in range(2):
+        got = np.load(tmp_path / f"process{i}.npz")
+        assert len(got.files) == len(expected.files) > 0
+        for name in expected.files:
+            np.testing.assert_allclose(got[name], expected[name], atol=1e-5)
 
 
 def test_shard_batch_places_rows_and_rejects_scalars():
