@@ -2,6 +2,7 @@
 the loss on a tiny synthetic scene, stage-2 batches and the command-line config logic."""
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -232,3 +233,42 @@ def test_bundle_batches_map_match_pixels_onto_the_cropped_example(tiny):
 
     assert target_error(pixels) < 0.75
     assert target_error(mapped((0.0, 0.0))) > 2.0  # the crop ignored: rows 3 px off
+
+
+def test_bin_train_runs_both_stages_then_evaluates(tiny, tmp_path, capsys):
+    _, _, root = tiny
+    workdir = tmp_path / "run"
+    tiny_sets = [
+        "model.width=0.125",
+        "model.spatial_layers=2",
+        "data.image_height=48",
+        "data.image_width=64",
+        "data.augment=false",
+        "bundle.max_tracks=64",
+        "bundle.min_matches=8",
+        "train.batch_size=2",
+        "train.bundle_size=2",
+        "train.warmup_steps=0",
+        "train.stage2_warmup_steps=0",
+        "train.checkpoint_every=2",
+        "train.log_every=1",
+        "eval.batch_size=2",
+    ]
+    argv = ["--scene", "tiny", "--data-root", str(root), "--workdir", str(workdir)]
+    argv += [arg for item in tiny_sets for arg in ("--set", item)]
+    # --steps 6 keeps the 7-Scenes cpu preset's stage ratio (10:1): 5 + 1 steps.
+    assert train.main(argv + ["--steps", "6"]) == 0
+    out = capsys.readouterr().out
+    assert "training tiny (7scenes, preset cpu): 5 + 1 steps, batch 2" in out
+    assert "test: median" in out and "(4 frames," in out
+    saved = json.loads((workdir / "config.json").read_text())
+    assert (saved["train"]["stage1_steps"], saved["train"]["stage2_steps"]) == (5, 1)
+    records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    assert {r["stage"] for r in records if "stage" in r} == {1, 2}
+    assert json.loads((workdir / "eval_test.json").read_text())["summary"]["frames"] == 4
+    assert (
+        sorted(p.name for p in (workdir / "checkpoints").iterdir() if p.name.isdigit())[-1] == "6"
+    )
+    # An unknown scene is one clear error line and exit status 2.
+    assert train.main(["--scene", "nowhere", "--data-root", str(root)]) == 2
+    assert "train:" in capsys.readouterr().err
