@@ -100,37 +100,17 @@ class _Conv(nn.Module):
     def __call__(self, x):
         pad = self.kernel // 2
         init = self.kernel_init or (_relu_init if self.relu else _linear_init)
-        if self.kernel == 1 and self.stride == 1:
-            x = _Pointwise(self.features, self.dtype, init, self.bias_init, name="Conv_0")(x)
-        else:
-            x = nn.Conv(
-                self.features,
-                (self.kernel, self.kernel),
-                strides=(self.stride, self.stride),
-                padding=((pad, pad), (pad, pad)),
-                dtype=self.dtype,
-                param_dtype=jnp.float32,
-                kernel_init=init,
-                bias_init=self.bias_init,
-            )(x)
+        x = nn.Conv(
+            self.features,
+            (self.kernel, self.kernel),
+            strides=(self.stride, self.stride),
+            padding=((pad, pad), (pad, pad)),
+            dtype=self.dtype,
+            param_dtype=jnp.float32,
+            kernel_init=init,
+            bias_init=self.bias_init,
+        )(x)
         return nn.relu(x) if self.relu else x
-
-
-class _Pointwise(nn.Module):
-    """A 1x1 convolution as one matmul over the channel axis (XLA:CPU's dot path is faster
-    than its convolution path, docs/PERFORMANCE.md); same parameters as ``nn.Conv``'s."""
-
-    features: int
-    dtype: jnp.dtype
-    kernel_init: nn.initializers.Initializer
-    bias_init: nn.initializers.Initializer
-
-    @nn.compact
-    def __call__(self, x):
-        kernel = self.param("kernel", self.kernel_init, (1, 1, x.shape[-1], self.features))
-        bias = self.param("bias", self.bias_init, (self.features,))
-        y = jnp.dot(x.astype(self.dtype), kernel[0, 0].astype(self.dtype))
-        return y + bias.astype(self.dtype)
 
 
 class _TransformerLayer(nn.Module):
