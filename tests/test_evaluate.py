@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import sgl_jax
-from sgl_jax import checkpoint, evaluate
+from sgl_jax import checkpoint, diagnose, evaluate, model
 from sgl_jax.config import Config, ModelConfig, PnPConfig, save_json
 from sgl_jax.data import open_scene, synthetic
 
@@ -162,6 +162,46 @@ def test_json_round_trip_keeps_failures_infinite(tmp_path):
     assert loaded["frames"][0]["rotation_error_deg"] == math.inf
 
 
+def test_diagnosis_matches_numpy_and_true_points_give_the_true_pose(params, frames):
+    config = Config()
+    result = diagnose.diagnose_frames(params, frames, config, alpha=0.0, progress=False)
+    assert len(result["frames"]) == len(frames)
+    frame, record = frames[0], result["frames"][0]
+    coords, conf = (np.asarray(x[0], np.float64) for x in model.apply(params, frame.image[None]))
+    # Independent reprojection of every patch's point to its 64 pixel centres (GT pose).
+    w2c = np.linalg.inv(frame.cam_to_world)
+    cam = coords.reshape(-1, 3) @ w2c[:3, :3].T + w2c[:3, 3]
+    # Points behind the camera are projected at the clamped depth, as geometry.project does.
+    uv = (cam[:, :2] / np.maximum(cam[:, 2:], 1e-6)) @ frame.K[:2, :2].T + frame.K[:2, 2]
+    grid_w = coords.shape[1]
+    patch = np.arange(len(uv))
+    k = np.arange(64)
+    centres = np.stack(
+        [
+            8 * (patch[:, None] % grid_w) + k % 8 + 0.5,
+            8 * (patch[:, None] // grid_w) + k // 8 + 0.5,
+        ],
+        axis=-1,
+    )
+    errors = np.linalg.norm(uv[:, None] - centres, axis=-1)
+    chosen = errors[patch, conf.reshape(len(uv), 64).argmax(-1)]
+    assert record["kept"] == len(uv)  # alpha 0 keeps every patch
+    np.testing.assert_allclose(record["nearest_px"], np.median(errors.min(-1)), rtol=1e-3)
+    np.testing.assert_allclose(record["keypoint_px"], np.median(chosen), rtol=1e-3)
+    for record in result["frames"]:
+        assert record["keypoint_px"] >= record["nearest_px"]
+        # The true points (rendered depth, 1 mm noise) at any pixels give the true pose.
+        t_cm, r_deg = record["true_points"]
+        assert t_cm < 1.0 and r_deg < 0.5
+        assert record["coord_error_cm"] > 0
+    summary = result["summary"]
+    for way in diagnose.WAYS:
+        t_cm = [r[way][0] for r in result["frames"]]
+        assert summary[way]["median_translation_cm"] == pytest.approx(np.median(t_cm))
+    with pytest.raises(ValueError, match="every"):
+        diagnose.diagnose_frames(params, frames, config, every=0)
+
+
 # ---- bin/eval end to end -------------------------------------------------------------------
 
 
@@ -202,7 +242,10 @@ def test_bin_eval_end_to_end(workdir, data_root, tmp_path, capsys):
     assert table.count("| tiny |") == 3  # one row per alpha
     assert "| tiny |" in capsys.readouterr().out
 
-    assert main(args + ["--alpha", "0.8"]) == 0
+    assert main(args + ["--alpha", "0.8", "--diagnose", "--diagnose-every", "2"]) == 0
+    assert "perfect confidence" in capsys.readouterr().out
+    diagnosis = json.loads((tmp_path / "tiny_diagnosis_test.json").read_text())
+    assert diagnosis["alpha"] == 0.8 and len(diagnosis["frames"]) == 3  # frames 0, 2, 4
     single = json.loads(out.read_text())
     assert set(single["summary"]) == SUMMARY_KEYS and single["alpha"] == 0.8
     merged = tmp_path / "merged.md"

@@ -1,0 +1,173 @@
+"""Where a trained model's pose error comes from: the confidence's pixel choice or the points.
+
+SGL's pose rests on two predictions per patch: the 3D point y (Coord) and the pixel it is
+said to stand for (the argmax of Conf, Fine_uv). :func:`diagnose_frames` localizes each frame
+three ways with the same kept patches and the same OpenCV PnP+RANSAC, so the two error sources
+separate:
+
+- ``sgl``: y at the confidence's pixel (what ``predict`` does);
+- ``nearest_pixel``: y at the pixel centre it reprojects nearest to under the ground-truth
+  pose (an oracle for the pixel choice: what a perfect confidence head would pick);
+- ``true_points`` (frames with depth): the ground-truth scene coordinate of the confidence's
+  pixel at that pixel (an oracle for the points: what perfect coordinates would give).
+
+Per frame it also reports the median reprojection error (px, ground-truth pose) of y to the
+chosen pixel (``keypoint_px``), to its nearest pixel (``nearest_px``) and, with depth, the
+median distance of y to the nearest ground-truth point of its patch (``coord_error_cm``).
+Host-side NumPy/OpenCV around one jitted network call per frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from sgl_jax import geometry, keypoints, losses, metrics, model, pnp
+from sgl_jax.config import Config
+from sgl_jax.data.targets import patch_targets
+from sgl_jax.model import SGLParams
+
+WAYS = ("sgl", "nearest_pixel", "true_points")
+
+
+@jax.jit
+def _predict(params: SGLParams, image: jax.Array, K: jax.Array, cam_to_world: jax.Array, alpha):
+    coords, conf = model.apply(params, image[None])
+    coords, conf = coords[0], conf[0]
+    kp = keypoints.select_keypoints(conf, alpha)
+    errors, _ = losses.patch_reprojection_errors(coords, K, cam_to_world)
+    return coords, jnp.argmax(conf, axis=-1), jnp.argmin(errors, axis=-1), errors, kp
+
+
+def _pose_errors(points3d, points2d, mask, frame, config: Config) -> tuple[float, float]:
+    result = pnp.solve_pnp_ransac_host(points3d, points2d, mask, frame.K, config.pnp)
+    if not result.success:
+        return float("inf"), float("inf")
+    return metrics.pose_errors(frame.cam_to_world, np.asarray(result.cam_to_world))
+
+
+def diagnose_frame(params: SGLParams, frame: Any, config: Config, alpha: float) -> dict:
+    """The three poses and the per-patch medians of one frame (see the module docstring).
+
+    ``frame``: a ``data.Frame``; its image (and depth) are cropped at the bottom/right to whole
+    8x8 patches, as evaluation does (K unchanged).
+    """
+    patch = params.config.patch_size
+    height = frame.image.shape[0] // patch * patch
+    width = frame.image.shape[1] // patch * patch
+    frame = dataclasses.replace(
+        frame,
+        image=frame.image[:height, :width],
+        depth=None if frame.depth is None else frame.depth[:height, :width],
+    )
+    coords, chosen, nearest, errors, kp = jax.device_get(
+        _predict(
+            params,
+            jnp.asarray(frame.image),
+            jnp.asarray(frame.K, jnp.float32),
+            jnp.asarray(frame.cam_to_world, jnp.float32),
+            jnp.float32(alpha),
+        )
+    )
+    grid_h, grid_w = coords.shape[:2]
+    n = grid_h * grid_w
+    centres = np.asarray(geometry.patch_pixel_centers(grid_h, grid_w)).reshape(n, -1, 2)
+    rows = np.arange(n)
+    chosen, nearest = chosen.reshape(n), nearest.reshape(n)
+    points = coords.reshape(n, 3)
+    errors = errors.reshape(n, -1)
+    mask = np.asarray(kp.mask)
+    record = {
+        "name": frame.name,
+        "kept": int(mask.sum()),
+        "keypoint_px": float(np.median(errors[rows, chosen][mask])),
+        "nearest_px": float(np.median(errors[rows, nearest][mask])),
+        "sgl": _pose_errors(points, centres[rows, chosen], mask, frame, config),
+        "nearest_pixel": _pose_errors(points, centres[rows, nearest], mask, frame, config),
+        "true_points": None,
+        "coord_error_cm": None,
+    }
+    if frame.depth is not None:
+        targets, valid = patch_targets(frame.depth, frame.K, frame.cam_to_world)
+        targets, valid = targets.reshape(n, -1, 3), valid.reshape(n, -1)
+        distance = np.linalg.norm(points[:, None] - targets, axis=-1)
+        has_target = valid.any(axis=1)
+        closest = np.where(valid, distance, np.inf).min(axis=1)
+        record["coord_error_cm"] = float(100 * np.median(closest[has_target]))
+        truth_ok = mask & valid[rows, chosen]
+        record["true_points"] = _pose_errors(
+            targets[rows, chosen], centres[rows, chosen], truth_ok, frame, config
+        )
+    return record
+
+
+def diagnose_frames(
+    params: SGLParams,
+    frames: Sequence,
+    config: Config,
+    *,
+    alpha: float | None = None,
+    every: int = 1,
+    progress: bool = True,
+) -> dict:
+    """:func:`diagnose_frame` on every ``every``-th frame; returns ``{"alpha", "frames":
+    [records], "summary": {way: {"median_translation_cm", "median_rotation_deg"} for each way
+    measured, "keypoint_px", "nearest_px", "coord_error_cm": medians over frames}}``."""
+    if every < 1:
+        raise ValueError(f"every must be >= 1, got {every}")
+    alpha = config.selection.alpha if alpha is None else float(alpha)
+    indices = range(0, len(frames), every)
+    records = [
+        diagnose_frame(params, frames[i], config, alpha)
+        for i in tqdm(indices, desc="diagnose", unit="frame", disable=not progress)
+    ]
+    summary: dict[str, Any] = {}
+    for way in WAYS:
+        poses = [r[way] for r in records if r[way] is not None]
+        if poses:
+            t_cm, r_deg = np.asarray(poses, np.float64).T
+            summary[way] = {
+                "median_translation_cm": float(np.median(t_cm)),
+                "median_rotation_deg": float(np.median(r_deg)),
+            }
+    for key in ("keypoint_px", "nearest_px", "coord_error_cm"):
+        values = [r[key] for r in records if r[key] is not None]
+        summary[key] = float(np.median(values)) if values else None
+    return {"alpha": alpha, "frames": records, "summary": summary}
+
+
+def format_diagnosis(name: str, split: str, diagnosis: dict) -> str:
+    """A short Markdown table of :func:`diagnose_frames`' summary."""
+    summary = diagnosis["summary"]
+    lines = [
+        f"{name} ({split}, {len(diagnosis['frames'])} frames, alpha {diagnosis['alpha']:g}):",
+        "| localized with | median cm | median deg |",
+        "|---|---:|---:|",
+    ]
+    labels = {
+        "sgl": "predicted points at the confidence's pixel (SGL)",
+        "nearest_pixel": "predicted points at their nearest pixel (perfect confidence)",
+        "true_points": "true points at the confidence's pixel (perfect coordinates)",
+    }
+    for way in WAYS:
+        if way in summary:
+            row = summary[way]
+            lines.append(
+                f"| {labels[way]} | {row['median_translation_cm']:.2f} | "
+                f"{row['median_rotation_deg']:.2f} |"
+            )
+    lines.append(
+        f"reprojection of the points (px, median): {summary['keypoint_px']:.2f} at the "
+        f"confidence's pixel, {summary['nearest_px']:.2f} at the nearest pixel"
+    )
+    if summary["coord_error_cm"] is not None:
+        lines.append(
+            f"distance to the nearest true point of the patch: {summary['coord_error_cm']:.2f} cm"
+        )
+    return "\n".join(lines) + "\n"
