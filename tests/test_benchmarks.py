@@ -1,4 +1,5 @@
-"""The benchmark harness (smoke mode), the PyTorch twin and the XLA CPU flag set-up."""
+"""The benchmark harness (smoke mode, with or without torch), the PyTorch twin (with torch)
+and the XLA CPU flag set-up."""
 
 import json
 import warnings
@@ -12,8 +13,14 @@ from benchmarks import cases
 from sgl_jax import model, runtime
 from sgl_jax.config import ModelConfig
 
-torch = pytest.importorskip("torch")
-from benchmarks import torch_twin  # noqa: E402  (needs torch)
+try:
+    import torch
+
+    from benchmarks import torch_twin
+except ImportError:  # the twin is optional (extra "bench"); the harness must run without it
+    torch = torch_twin = None
+
+needs_torch = pytest.mark.skipif(torch is None, reason="torch not installed (extra 'bench')")
 
 
 def _shapes_param_count(config: ModelConfig) -> int:
@@ -22,6 +29,7 @@ def _shapes_param_count(config: ModelConfig) -> int:
     return sum(int(np.prod(leaf.shape)) for leaf in jax.tree.leaves(shapes))
 
 
+@needs_torch
 @pytest.mark.parametrize(
     "config",
     [ModelConfig(), ModelConfig(width=0.25), ModelConfig(width=0.1, spatial_layers=6)],
@@ -31,11 +39,13 @@ def test_twin_has_the_flax_parameter_count(config):
     assert torch_twin.param_count(torch_twin.build(config)) == _shapes_param_count(config)
 
 
+@needs_torch
 def test_twin_rejects_transformer_spatial_block():
     with pytest.raises(ValueError, match="spatial_block='conv'"):
         torch_twin.build(ModelConfig(spatial_block="transformer"))
 
 
+@needs_torch
 @pytest.mark.parametrize("size", [(16, 24), (40, 32)])
 def test_twin_computes_what_the_flax_model_computes(size):
     config = ModelConfig(width=0.125, spatial_layers=2)
@@ -97,13 +107,27 @@ def test_smoke_run_writes_the_documented_json(tmp_path):
         if case["torch_ms"] is not None:
             assert case["speedup_vs_torch"] == pytest.approx(case["torch_ms"] / case["jax_ms"])
     forward = by_name["forward/cpu/32x48/b1"]
-    convs = _conv_flops(cases.model_config("cpu", smoke=True), 32, 48)
-    # XLA counts the convolutions plus a few elementwise ops (bias, ReLU, normalisation).
-    assert convs <= forward["flops"] <= 1.2 * convs
+    if torch is not None:
+        convs = _conv_flops(cases.model_config("cpu", smoke=True), 32, 48)
+        # XLA counts the convolutions plus a few elementwise ops (bias, ReLU, normalisation).
+        assert convs <= forward["flops"] <= 1.2 * convs
+    else:
+        assert forward["torch_ms"] is None and forward["speedup_vs_torch"] is None
     assert forward["fraction_of_matmul_peak"] == pytest.approx(
         forward["gflops_per_s"] / forward["matmul_peak_gflops"]
     )
     assert all(s["reason"] for s in report["skipped"])
+
+
+def test_conv_layer_benchmark_smoke_run(tmp_path):
+    from benchmarks import conv_layers
+
+    out = tmp_path / "convs.json"
+    rows = conv_layers.main(["--smoke", "--json", str(out)])
+    assert json.loads(out.read_text()) == rows and len(rows) == 2
+    for row in rows:
+        assert row["lax_ms"] > 0 and row["sgl_jax_ms"] > 0
+        assert ("torch_ms" in row) == (torch is not None)
 
 
 def test_merge_xla_flags_keeps_the_users_setting():
