@@ -11,7 +11,8 @@ branch: confidence block (3x3 convs 32 s1, 64 s2, 128 s2, 256 s2) and refinement
 128, 1x1 64, BReLU-1) giving Conf ``[h, w, 64]``. Fusion: concat(spatial, confidence block) ->
 1x1 512 ReLU -> 1x1 512 ReLU -> 3x3 conv to 3, plus the scene centre -> Coord ``[h, w, 3]``.
 ``h = H / 8``, ``w = W / 8``. Widths scale by ``ModelConfig.width`` except the 64 confidence
-channels and the 3 coordinate channels.
+channels and the 3 coordinate channels. Convolutions keep XLA's forward but take rewritten
+gradients that run faster on XLA:CPU (``_conv_general_dilated``; docs/PERFORMANCE.md).
 """
 
 from __future__ import annotations
