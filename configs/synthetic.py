@@ -10,9 +10,10 @@ def get_config(preset: str = "cpu") -> Config:
     config = Config(
         dataset="synthetic",
         model=ModelConfig(width=0.25, spatial_layers=4),
-        # alpha 0.3: at this step budget the confidence maps are flat enough that 0.8 keeps too
-        # few patches; the 1500-step net failed PnP on 14/60 test frames at 0.8, none at 0.3.
-        selection=SelectionConfig(alpha=0.3),
+        # alpha 0.7, the low end of the paper's 0.70-0.95: at 3000 stage-1 steps every alpha in
+        # 0.0-0.8 gave 17-25 cm / 7.6-11.6 deg on the test split with no PnP failure (the
+        # 1500-step net had failed 14/60 frames at 0.8; docs/USAGE.md, "Training").
+        selection=SelectionConfig(alpha=0.7),
         # Photometric augmentation only: the test sequence's lamp combination is in no training
         # sequence, and the geometric part (scale/rotation) slowed convergence too much here.
         # Measured at 600-800 stage-1 steps in docs/USAGE.md.
@@ -26,7 +27,9 @@ def get_config(preset: str = "cpu") -> Config:
         ),
         train=TrainConfig(
             batch_size=4,
-            stage1_steps=1800,
+            # 3000: the most that keeps the fresh-clone main job well inside 15 min on 2 cores;
+            # 1800 steps gave 36.6 cm, 3000 gave 19.0 cm (test median, docs/USAGE.md).
+            stage1_steps=3000,
             stage2_steps=30,
             learning_rate=1e-3,
             warmup_steps=50,
