@@ -175,14 +175,18 @@ def _conv_general_dilated(
     feature_group_count=1,
     precision=None,
 ):
-    """``lax.conv_general_dilated`` for ``nn.Conv`` with faster gradients on XLA:CPU: plain
-    NHWC convs with a kernel larger than 1x1 go through ``_conv_stride1`` (stride 1) or
-    ``_stride2_conv`` (3x3, stride 2, pad 1, even height and width, fewer than 128 input
-    channels: from 128 on XLA's own gradients were as fast). Same values."""
+    """``lax.conv_general_dilated`` for ``nn.Conv`` with faster gradients on XLA:CPU.
+
+    On the CPU backend, plain NHWC convs with a kernel larger than 1x1 go through
+    ``_conv_stride1`` (stride 1) or ``_stride2_conv`` (3x3, stride 2, pad 1, even height and
+    width, fewer than 128 input channels: from 128 on XLA's own gradients were as fast).
+    Same values as ``lax.conv_general_dilated``.
+    """
     strides = tuple(window_strides)
     padding = tuple(map(tuple, padding))
     plain = (
-        feature_group_count == 1
+        jax.default_backend() == "cpu"  # measured there only; cuDNN has its own gradients
+        and feature_group_count == 1
         and precision is None
         and all(d == 1 for d in (lhs_dilation or (1, 1)) + (rhs_dilation or (1, 1)))
         and dimension_numbers == _nhwc_dimensions(lhs.shape, rhs.shape)
