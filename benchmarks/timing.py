@@ -15,13 +15,24 @@ def load_average() -> float:
     return os.getloadavg()[0]
 
 
+# Idle time before each timed call. Thread pools spin-wait after their work: a JAX step timed
+# right after the NumPy (OpenBLAS) matmul ran 162 ms against 106 ms with this pause
+# (docs/PERFORMANCE.md), so without it each framework paid for the one timed before it.
+SETTLE_S = 0.2
+
+
 def time_alternating(
-    fns: dict[str, Callable[[], object]], repeats: int, warmup: int = 1
+    fns: dict[str, Callable[[], object]],
+    repeats: int,
+    warmup: int = 1,
+    settle_s: float = SETTLE_S,
 ) -> dict[str, list[float]]:
     """Wall-clock ms of each callable, run in turn ``repeats`` times after ``warmup`` rounds.
 
     Each callable must block until its result is ready. Interleaving the frameworks exposes
-    them to the same machine load, so their ratio is meaningful even when absolute times move.
+    them to the same machine load, so their ratio is meaningful even when absolute times move;
+    ``settle_s`` of idle time before every timed call lets the previous callable's threads stop
+    spinning (not timed).
     """
     for _ in range(warmup):
         for fn in fns.values():
@@ -29,6 +40,7 @@ def time_alternating(
     times: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(repeats):
         for name, fn in fns.items():
+            time.sleep(settle_s)
             start = time.perf_counter()
             fn()
             times[name].append((time.perf_counter() - start) * 1e3)
