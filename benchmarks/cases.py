@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from benchmarks.timing import SETTLE_S, load_average, median, time_alternating, xla_flops
+from benchmarks.timing import load_average, median, time_alternating, xla_flops
 from sgl_jax import model
 from sgl_jax.config import Config, ModelConfig, load_preset
 
@@ -52,15 +52,13 @@ class Context:
     use_torch: bool
     real_steps: bool = True  # also time sgl_jax.train's steps (not only the twin step)
     peak_size: int = 2048  # matmul timed in every alternation: the peak under the same load
-    settle_s: float = SETTLE_S  # idle time before each timed call (0 in smoke runs)
+    lead_in: bool = True  # an untimed call before each timed one (off in smoke runs)
 
     def alternate(self, fns: dict[str, Callable[[], object]]) -> dict[str, list[float]]:
         """:func:`time_alternating` of ``fns`` plus a fp32 NumPy matmul ("peak") in the loop."""
         rng = np.random.default_rng(0)
         a = rng.standard_normal((self.peak_size, self.peak_size), dtype=np.float32)
-        return time_alternating(
-            {**fns, "peak": lambda: a @ a}, self.repeats, settle_s=self.settle_s
-        )
+        return time_alternating({**fns, "peak": lambda: a @ a}, self.repeats, lead_in=self.lead_in)
 
     def peak_from(self, times: dict[str, list[float]]) -> float:
         """GFLOP/s of the matmul timed beside the case (best repeat, as ``matmul_peak``)."""
@@ -494,7 +492,7 @@ def run_pnp(ctx: Context, outlier_fraction: float) -> list[dict]:
     points3d, points2d, mask, K = pnp_problem(n, outlier_fraction)
     config = PnPConfig()
     fn = lambda: pnp.solve_pnp_ransac_host(points3d, points2d, mask, K, config)  # noqa: E731
-    times = time_alternating({"jax": fn}, ctx.repeats, settle_s=ctx.settle_s)
+    times = time_alternating({"jax": fn}, ctx.repeats, lead_in=ctx.lead_in)
     return [
         result(
             f"pnp_ransac/{n}pts/{round(outlier_fraction * 100)}pct_outliers",
@@ -514,7 +512,7 @@ def run_predict(ctx: Context, shape: Shape) -> list[dict]:
     image = synthetic_batch(shape)["image"][0]
     K = scaled_K(shape.height, shape.width)
     fn = lambda: jax.block_until_ready(api.predict(params, image, K))  # noqa: E731
-    times = time_alternating({"jax": fn}, ctx.repeats, settle_s=ctx.settle_s)
+    times = time_alternating({"jax": fn}, ctx.repeats, lead_in=ctx.lead_in)
     return [
         result(
             f"predict/{shape.tag}",
@@ -543,7 +541,7 @@ def run_evaluate(ctx: Context, shape: Shape, frames: int) -> list[dict]:
     run = lambda: evaluate.evaluate_scene(  # noqa: E731
         params, scene, config, batch_size=shape.batch, progress=False
     )
-    times = time_alternating({"jax": run}, ctx.repeats, settle_s=ctx.settle_s)
+    times = time_alternating({"jax": run}, ctx.repeats, lead_in=ctx.lead_in)
     return [
         result(
             f"evaluate/{shape.tag}/{frames}frames",
@@ -577,7 +575,7 @@ def run_pipeline(ctx: Context) -> list[dict]:
     batch = 2 if ctx.smoke else config.train.batch_size
     steps = iter(range(10**6))
     fn = lambda: pipeline.make_batch(frames, config.data, batch, 0, next(steps))  # noqa: E731
-    times = time_alternating({"jax": fn}, ctx.repeats, settle_s=ctx.settle_s)
+    times = time_alternating({"jax": fn}, ctx.repeats, lead_in=ctx.lead_in)
     return [
         result(
             f"data_pipeline/7scenes-redkitchen/b{batch}",

@@ -27,7 +27,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from benchmarks.timing import SETTLE_S, median, time_alternating  # noqa: E402
+from benchmarks.timing import median, time_alternating  # noqa: E402
 from sgl_jax import model  # noqa: E402
 
 # (net, batch, height, width, in channels, out channels, kernel, stride)
@@ -107,7 +107,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         fns = {"lax": _jax_step(lax_conv, x, w), "sgl_jax": _jax_step(our_conv, x, w)}
         if torch is not None:
             fns["torch"] = _torch_step(torch, batch, height, width, cin, cout, kernel, stride)
-        times = time_alternating(fns, repeats, settle_s=0.0 if args.smoke else SETTLE_S)
+        times = time_alternating(fns, repeats, lead_in=not args.smoke)
         row = {
             "name": f"{net}/b{batch}/{height}x{width}/{cin}->{cout}/k{kernel}s{stride}",
             **{f"{k}_ms": median(v) for k, v in times.items()},

@@ -60,7 +60,8 @@ def main() -> None:
                     skipped.append({"name": name, "reason": "time budget spent"})
                     continue
                 try:
-                    times = time_alternating({name: fn}, args.repeats, warmup=2)[name]
+                    timed = time_alternating({name: fn}, args.repeats, warmup=2, lead_in=False)
+                    times = timed[name]
                 except Exception as error:  # noqa: BLE001 - e.g. out of memory: record it
                     skipped.append({"name": name, "reason": repr(error)[:500]})
                     continue

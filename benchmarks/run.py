@@ -148,7 +148,7 @@ def main(argv: list[str] | None = None) -> dict:
         use_torch=not args.no_torch,
         real_steps=not args.twin_only,
         peak_size=256 if args.smoke else 2048,
-        settle_s=0.0 if args.smoke else timing.SETTLE_S,
+        lead_in=not args.smoke,
     )
     rows, skipped = [], []
     started = time.perf_counter()

@@ -15,24 +15,20 @@ def load_average() -> float:
     return os.getloadavg()[0]
 
 
-# Idle time before each timed call. Thread pools spin-wait after their work: a JAX step timed
-# right after the NumPy (OpenBLAS) matmul ran 162 ms against 106 ms with this pause
-# (docs/PERFORMANCE.md), so without it each framework paid for the one timed before it.
-SETTLE_S = 0.2
-
-
 def time_alternating(
     fns: dict[str, Callable[[], object]],
     repeats: int,
     warmup: int = 1,
-    settle_s: float = SETTLE_S,
+    lead_in: bool = True,
 ) -> dict[str, list[float]]:
     """Wall-clock ms of each callable, run in turn ``repeats`` times after ``warmup`` rounds.
 
     Each callable must block until its result is ready. Interleaving the frameworks exposes
-    them to the same machine load, so their ratio is meaningful even when absolute times move;
-    ``settle_s`` of idle time before every timed call lets the previous callable's threads stop
-    spinning (not timed).
+    them to the same machine load, so their ratio is meaningful even when absolute times move.
+    With ``lead_in`` every timed call follows one untimed call of the same callable, so it runs
+    back to back with itself, as in a training loop: thread pools spin-wait after their work,
+    and without the lead-in each callable paid for the one before it (a JAX step timed right
+    after the NumPy matmul took 162 ms, against 106 ms after a pause; docs/PERFORMANCE.md).
     """
     for _ in range(warmup):
         for fn in fns.values():
@@ -40,7 +36,8 @@ def time_alternating(
     times: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(repeats):
         for name, fn in fns.items():
-            time.sleep(settle_s)
+            if lead_in:
+                fn()
             start = time.perf_counter()
             fn()
             times[name].append((time.perf_counter() - start) * 1e3)
