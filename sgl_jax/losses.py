@@ -263,7 +263,10 @@ def stage1_loss(
         loss; mean over images. Metrics (scalars): loss, coord_loss / repro_loss (means over
         the images that use them), conf_loss, coord_err_cm_mean / coord_err_cm_median (over
         patches with a depth target), repro_inlier_frac (patches whose point reprojects within
-        metric_inlier_px of its patch), repro_valid_frac (DSAC* validity), depth_frac.
+        metric_inlier_px of its patch), repro_valid_frac (DSAC* validity), depth_frac,
+        keypoint_px_median (reprojection error, px, of each point to the pixel its confidence
+        argmax picks) and keypoint_gap_px_median (that minus the error to its nearest pixel),
+        both lower medians over the metric_inlier_px patches.
     """
     if isinstance(pred, Mapping):
         coords, conf = pred["coords"], pred["conf"]
