@@ -492,7 +492,7 @@ def run_pnp(ctx: Context, outlier_fraction: float) -> list[dict]:
     points3d, points2d, mask, K = pnp_problem(n, outlier_fraction)
     config = PnPConfig()
     fn = lambda: pnp.solve_pnp_ransac_host(points3d, points2d, mask, K, config)  # noqa: E731
-    times = time_alternating({"jax": fn}, ctx.repeats, lead_in=ctx.lead_in)
+    times = time_alternating({"jax": fn}, ctx.repeats)
     return [
         result(
             f"pnp_ransac/{n}pts/{round(outlier_fraction * 100)}pct_outliers",
@@ -512,7 +512,7 @@ def run_predict(ctx: Context, shape: Shape) -> list[dict]:
     image = synthetic_batch(shape)["image"][0]
     K = scaled_K(shape.height, shape.width)
     fn = lambda: jax.block_until_ready(api.predict(params, image, K))  # noqa: E731
-    times = time_alternating({"jax": fn}, ctx.repeats, lead_in=ctx.lead_in)
+    times = time_alternating({"jax": fn}, ctx.repeats)
     return [
         result(
             f"predict/{shape.tag}",
@@ -541,7 +541,7 @@ def run_evaluate(ctx: Context, shape: Shape, frames: int) -> list[dict]:
     run = lambda: evaluate.evaluate_scene(  # noqa: E731
         params, scene, config, batch_size=shape.batch, progress=False
     )
-    times = time_alternating({"jax": run}, ctx.repeats, lead_in=ctx.lead_in)
+    times = time_alternating({"jax": run}, ctx.repeats)
     return [
         result(
             f"evaluate/{shape.tag}/{frames}frames",
@@ -575,7 +575,7 @@ def run_pipeline(ctx: Context) -> list[dict]:
     batch = 2 if ctx.smoke else config.train.batch_size
     steps = iter(range(10**6))
     fn = lambda: pipeline.make_batch(frames, config.data, batch, 0, next(steps))  # noqa: E731
-    times = time_alternating({"jax": fn}, ctx.repeats, lead_in=ctx.lead_in)
+    times = time_alternating({"jax": fn}, ctx.repeats)
     return [
         result(
             f"data_pipeline/7scenes-redkitchen/b{batch}",

@@ -60,8 +60,7 @@ def main() -> None:
                     skipped.append({"name": name, "reason": "time budget spent"})
                     continue
                 try:
-                    timed = time_alternating({name: fn}, args.repeats, warmup=2, lead_in=False)
-                    times = timed[name]
+                    times = time_alternating({name: fn}, args.repeats, warmup=2)[name]
                 except Exception as error:  # noqa: BLE001 - e.g. out of memory: record it
                     skipped.append({"name": name, "reason": repr(error)[:500]})
                     continue

@@ -25,11 +25,13 @@ def time_alternating(
 
     Each callable must block until its result is ready. Interleaving the frameworks exposes
     them to the same machine load, so their ratio is meaningful even when absolute times move.
-    With ``lead_in`` every timed call follows one untimed call of the same callable, so it runs
-    back to back with itself, as in a training loop: thread pools spin-wait after their work,
-    and without the lead-in each callable paid for the one before it (a JAX step timed right
-    after the NumPy matmul took 162 ms, against 106 ms after a pause; docs/PERFORMANCE.md).
+    With ``lead_in`` and several callables, every timed call follows one untimed call of the
+    same callable, so it runs back to back with itself, as in a training loop: thread pools
+    spin-wait after their work, and without the lead-in each callable paid for the one before
+    it (a JAX step timed right after the NumPy matmul took 162 ms, against 106 ms after a
+    pause; docs/PERFORMANCE.md). A single callable always follows itself.
     """
+    lead_in = lead_in and len(fns) > 1
     for _ in range(warmup):
         for fn in fns.values():
             fn()
