@@ -140,6 +140,8 @@ class TrainConfig:
     grad_clip_norm: float = 10.0  # global-norm gradient clipping
     stage2_regularizer_weight: float = 1.0  # weight of the stage-1 loss inside stage 2
     stage2_pnp: str = "callback"  # stage-2 RANSAC: "callback" (inside the step) or "host"
+    eval_every: int = 0  # evaluate the test split every N steps into metrics.jsonl (0: never)
+    eval_frames: int = 0  # test frames of those evaluations (a fixed, evenly spaced subset; 0: all)
 
 
 @dataclasses.dataclass(frozen=True)
