@@ -84,7 +84,11 @@ class LossConfig:
     sigma_px: float = 4.0  # width of the confidence target exp(-(r_k / sigma)^2)
     confidence_weight: float = 1.0
     coord_clamp_m: float = 1.0  # robust clamp of the coordinate loss
-    # Soft-min temperature (m) over the patch's targets; 0 = the hard nearest target.
+    # Which pixel of its patch a point is trained to stand for: "nearest" (the nearest valid
+    # target, anywhere in the patch), "centre" (channel 36, DSAC*'s patch-centre target) or
+    # "confidence" (the confidence's stop-gradient argmax, Fine_uv). docs/DESIGN.md.
+    coord_target: str = "nearest"
+    # Soft-min temperature (m) over the patch's targets ("nearest" only); 0 = the hard nearest.
     coord_softmin_m: float = 0.0
     repro_clamp_px: float = 50.0  # DSAC*-style bound on reprojection errors
     min_depth_m: float = 0.1

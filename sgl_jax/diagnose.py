@@ -142,6 +142,84 @@ def diagnose_frames(
     return {"alpha": alpha, "frames": records, "summary": summary}
 
 
+@jax.jit
+def _network_and_errors(params: SGLParams, image: jax.Array, K: jax.Array, cam_to_world):
+    coords, conf = model.apply(params, image[None])
+    errors, _ = losses.patch_reprojection_errors(coords[0], K, cam_to_world)
+    return coords[0], conf[0], errors
+
+
+_select_alphas = jax.jit(jax.vmap(keypoints.select_keypoints, in_axes=(None, 0)))
+
+
+def kept_point_curve(
+    params: SGLParams,
+    frames: Sequence,
+    config: Config,
+    alphas: Sequence[float],
+    *,
+    every: int = 1,
+    progress: bool = True,
+) -> list[dict]:
+    """How good the points are that each alpha keeps: "confidence means reliability".
+
+    For every ``every``-th frame and each alpha, the kept patches' points are compared, at the
+    pixel the confidence picks, with the truth: their reprojection error under the
+    ground-truth pose (px, any frame) and their distance to the ground-truth scene coordinate
+    of that pixel (cm, where the frame has depth there). Errors are pooled over the frames;
+    returns one row per alpha: ``alpha``, ``kept_frac``, ``median_px``, ``median_cm``
+    (None without depth).
+    """
+    alpha_array = jnp.asarray(np.asarray(alphas, np.float32))
+    pooled_px: list[list[np.ndarray]] = [[] for _ in alphas]
+    pooled_cm: list[list[np.ndarray]] = [[] for _ in alphas]
+    kept, total = np.zeros(len(alphas)), 0
+    patch = params.config.patch_size
+    for index in tqdm(range(0, len(frames), every), desc="kept points", disable=not progress):
+        frame = frames[index]
+        height = frame.image.shape[0] // patch * patch
+        width = frame.image.shape[1] // patch * patch
+        coords, conf, errors = _network_and_errors(
+            params,
+            jnp.asarray(frame.image[:height, :width]),
+            jnp.asarray(frame.K, jnp.float32),
+            jnp.asarray(frame.cam_to_world, jnp.float32),
+        )
+        kps = jax.device_get(_select_alphas(conf, alpha_array))
+        n = coords.shape[0] * coords.shape[1]
+        points = np.asarray(coords).reshape(n, 3)
+        chosen = np.asarray(jnp.argmax(conf, axis=-1)).reshape(n)
+        px = np.asarray(errors).reshape(n, -1)[np.arange(n), chosen]
+        cm = None
+        if frame.depth is not None:
+            targets, valid = patch_targets(
+                frame.depth[:height, :width], frame.K, frame.cam_to_world
+            )
+            target = targets.reshape(n, -1, 3)[np.arange(n), chosen]
+            has = valid.reshape(n, -1)[np.arange(n), chosen]
+            cm = np.where(has, 100.0 * np.linalg.norm(points - target, axis=-1), np.nan)
+        total += n
+        for a in range(len(alphas)):
+            mask = kps.mask[a]
+            kept[a] += mask.sum()
+            pooled_px[a].append(px[mask])
+            if cm is not None:
+                pooled_cm[a].append(cm[mask])
+    rows = []
+    for a, alpha in enumerate(alphas):
+        cm_values = np.concatenate(pooled_cm[a]) if pooled_cm[a] else np.array([])
+        cm_values = cm_values[np.isfinite(cm_values)]
+        rows.append(
+            {
+                "alpha": float(alpha),
+                "kept_frac": float(kept[a] / max(total, 1)),
+                "median_px": float(np.median(np.concatenate(pooled_px[a]))),
+                "median_cm": float(np.median(cm_values)) if cm_values.size else None,
+            }
+        )
+    return rows
+
+
 def format_diagnosis(name: str, split: str, diagnosis: dict) -> str:
     """A short Markdown table of :func:`diagnose_frames`' summary."""
     summary = diagnosis["summary"]

@@ -90,6 +90,53 @@ def nearest_target_error(coords: Array, coords_gt: Array, valid: Array) -> tuple
     return _take_channel(dist, choice), jnp.any(valid, axis=-1)
 
 
+# The 8x8 patch has no centre pixel; channel 36 (row 4, column 4) is the pixel just below and
+# right of the patch centre, the one whose centre is 0.71 px from it.
+CENTRE_CHANNEL = (PAPER_PATCH_SIZE // 2) * PAPER_PATCH_SIZE + PAPER_PATCH_SIZE // 2
+
+
+def anchor_channels(rule: str, conf: Array) -> Array | None:
+    """The pixel (channel index ``[h, w]`` int32) each patch's point is trained to stand for.
+
+    ``rule``: ``"nearest"`` (no anchor: :func:`nearest_target_error`'s choice, returns None),
+    ``"centre"`` (channel :data:`CENTRE_CHANNEL`, DSAC*'s patch-centre target) or
+    ``"confidence"`` (the confidence's argmax B_uv, under stop-gradient: the point is trained
+    to be the scene point at Fine_uv). ``conf [h, w, 64]``.
+    """
+    if rule == "nearest":
+        return None
+    if rule == "centre":
+        return jnp.full(conf.shape[:2], CENTRE_CHANNEL, jnp.int32)
+    if rule == "confidence":
+        return jnp.argmax(jax.lax.stop_gradient(conf), axis=-1).astype(jnp.int32)
+    raise ValueError(f"coord_target must be 'nearest', 'centre' or 'confidence', got {rule!r}")
+
+
+def anchored_target_error(
+    coords: Array, coords_gt: Array, valid: Array, anchor: Array
+) -> tuple[Array, Array, Array]:
+    """Distance (m) from each patch's point to the target of its anchor pixel.
+
+    Where the anchor pixel has no target (a depth hole), the valid pixel of the patch nearest
+    to it in the image stands in (ties: lowest channel).
+
+    Args:
+        coords: [h, w, 3]; coords_gt: [h, w, 64, 3]; valid: [h, w, 64] bool (as in
+            :func:`nearest_target_error`); anchor: [h, w] int channel of each patch.
+    Returns:
+        err [h, w] (differentiable w.r.t. ``coords``), has_target [h, w] bool and the channel
+        [h, w] int32 whose target was used.
+    """
+    coords = jnp.asarray(coords)
+    chex.assert_rank([coords, coords_gt, valid, anchor], [3, 4, 3, 2])
+    offsets = geometry.patch_pixel_offsets(PAPER_PATCH_SIZE).astype(coords.dtype)  # [64, 2]
+    pixel_gap = jnp.sum(jnp.square(offsets - offsets[anchor][..., None, :]), axis=-1)
+    channel = jnp.argmin(jnp.where(valid, pixel_gap, jnp.inf), axis=-1).astype(jnp.int32)
+    targets = jnp.where(valid[..., None], coords_gt, 0.0)
+    target = jnp.take_along_axis(targets, channel[..., None, None], axis=-2)[..., 0, :]
+    return safe_norm(coords - target), jnp.any(valid, axis=-1), channel
+
+
 def patch_reprojection_errors(coords: Array, K: Array, cam_to_world: Array) -> tuple[Array, Array]:
     """Reprojection errors (px) of each patch's point to each of its 64 pixel centres.
 
@@ -127,7 +174,11 @@ def softmin_target_loss(
     return jnp.sum(jnp.where(valid, weights * soft_clamp(dist, clamp_m), 0.0), axis=-1)
 
 
-def _coordinate_terms(coords, coords_gt, valid, config: LossConfig):
+def _coordinate_terms(coords, coords_gt, valid, config: LossConfig, anchor=None):
+    if anchor is not None:
+        err, has_target, _ = anchored_target_error(coords, coords_gt, valid, anchor)
+        per_patch = soft_clamp(err, config.coord_clamp_m)
+        return masked_mean(per_patch, has_target), err, has_target
     err, has_target = nearest_target_error(coords, coords_gt, valid)
     if config.coord_softmin_m > 0:
         per_patch = softmin_target_loss(
@@ -138,15 +189,17 @@ def _coordinate_terms(coords, coords_gt, valid, config: LossConfig):
     return masked_mean(per_patch, has_target), err, has_target
 
 
-def _reprojection_terms(coords, K, cam_to_world, config: LossConfig):
+def _reprojection_terms(coords, K, cam_to_world, config: LossConfig, anchor=None):
     coords = jnp.asarray(coords)
     errors, points_cam = patch_reprojection_errors(coords, K, cam_to_world)
     nearest = _take_channel(errors, jnp.argmin(jax.lax.stop_gradient(errors), axis=-1))
+    # With an anchor the point must reproject onto its anchor pixel, not anywhere in the patch.
+    target_err = nearest if anchor is None else _take_channel(errors, anchor)
     depth = points_cam[..., 2]
     ok = (
         (depth >= config.min_depth_m)
         & (depth <= config.max_depth_m)
-        & (nearest < config.repro_clamp_px)
+        & (target_err < config.repro_clamp_px)
     )
     h, w = coords.shape[:2]
     half = PAPER_PATCH_SIZE / 2.0
@@ -155,7 +208,7 @@ def _reprojection_terms(coords, K, cam_to_world, config: LossConfig):
         jnp.asarray(K, coords.dtype), centre, jnp.full((h, w), config.target_depth_m, coords.dtype)
     )
     pull = jnp.sum(jnp.abs(points_cam - fallback), axis=-1)
-    per_patch = jnp.where(ok, soft_clamp(nearest, config.repro_soft_clamp_px), pull)
+    per_patch = jnp.where(ok, soft_clamp(target_err, config.repro_soft_clamp_px), pull)
     return jnp.mean(per_patch), errors, nearest, ok
 
 
@@ -225,8 +278,11 @@ def batch_confidence_loss(
 
 
 def _stage1_image(coords, conf, coords_gt, valid, K, cam_to_world, has_depth, config):
-    coord_loss, coord_err, has_target = _coordinate_terms(coords, coords_gt, valid, config)
-    repro_loss, errors, nearest, repro_ok = _reprojection_terms(coords, K, cam_to_world, config)
+    anchor = anchor_channels(config.coord_target, conf)
+    coord_loss, coord_err, has_target = _coordinate_terms(coords, coords_gt, valid, config, anchor)
+    repro_loss, errors, nearest, repro_ok = _reprojection_terms(
+        coords, K, cam_to_world, config, anchor
+    )
     conf_loss = _confidence_terms(conf, errors, config)
     keypoint_err = _take_channel(errors, jnp.argmax(conf, axis=-1))
     use_depth = jnp.logical_and(has_depth, config.use_depth)
@@ -237,7 +293,10 @@ def _stage1_image(coords, conf, coords_gt, valid, K, cam_to_world, has_depth, co
         "repro_loss": repro_loss,
         "conf_loss": conf_loss,
         "use_depth": use_depth,
-        "coord_err": coord_err,
+        "coord_err": coord_err
+        if anchor is None
+        else nearest_target_error(coords, coords_gt, valid)[0],
+        "coord_target_err": coord_err,
         "coord_mask": jnp.logical_and(has_target, has_depth),
         "repro_inlier": nearest < config.metric_inlier_px,
         "repro_valid": repro_ok,
@@ -295,6 +354,8 @@ def stage1_loss(
         "conf_loss": jnp.mean(terms["conf_loss"]),
         "coord_err_cm_mean": 100.0 * masked_mean(terms["coord_err"], terms["coord_mask"]),
         "coord_err_cm_median": 100.0 * masked_median(terms["coord_err"], terms["coord_mask"]),
+        "coord_target_cm_median": 100.0
+        * masked_median(terms["coord_target_err"], terms["coord_mask"]),
         "repro_inlier_frac": jnp.mean(terms["repro_inlier"].astype(dtype)),
         "repro_valid_frac": jnp.mean(terms["repro_valid"].astype(dtype)),
         "depth_frac": jnp.mean(use_depth.astype(dtype)),

@@ -121,7 +121,11 @@ def _apply_gradients(
     new_state = state.replace(
         step=state.step + 1, params=state.params.replace(variables=variables), opt_state=opt_state
     )
-    return new_state, optax.tree.norm(grads)
+    stage_step = state.step - (0 if stage == 1 else config.stage1_steps)
+    return new_state, {
+        "grad_norm": optax.tree.norm(grads),
+        "learning_rate": learning_rate_schedule(config, stage)(stage_step),
+    }
 
 
 def _stage1_loss(variables: dict, params: model.SGLParams, batch: dict, config: Config):
@@ -143,8 +147,8 @@ def train_step_stage1(
     del key
     grad_fn = jax.value_and_grad(_stage1_loss, has_aux=True)
     (loss, metrics), grads = grad_fn(state.params.variables, state.params, batch, config)
-    state, grad_norm = _apply_gradients(state, grads, config.train, stage=1)
-    return state, {**metrics, "loss": loss, "grad_norm": grad_norm}
+    state, update_metrics = _apply_gradients(state, grads, config.train, stage=1)
+    return state, {**metrics, "loss": loss, **update_metrics}
 
 
 # ----------------------------------------------------------------------------- stage 2
@@ -277,8 +281,8 @@ def stage2_update(
     del key
     grad_fn = jax.value_and_grad(_stage2_loss, has_aux=True)
     (loss, metrics), grads = grad_fn(state.params.variables, state.params, batch, init, config)
-    state, grad_norm = _apply_gradients(state, grads, config.train, stage=2)
-    return state, {**metrics, "loss": loss, "grad_norm": grad_norm}
+    state, update_metrics = _apply_gradients(state, grads, config.train, stage=2)
+    return state, {**metrics, "loss": loss, **update_metrics}
 
 
 def train_step_stage2(
@@ -464,7 +468,53 @@ class MetricsLog:
     def write(self, record: dict[str, Any]) -> None:
         if self.enabled:
             with self.path.open("a") as file:
-                file.write(json.dumps(record, sort_keys=True) + "\n")
+                # Strict JSON has no Infinity/NaN (a median over failed frames is infinite).
+                clean = {
+                    k: None if isinstance(v, float) and not math.isfinite(v) else v
+                    for k, v in record.items()
+                }
+                file.write(json.dumps(clean, sort_keys=True) + "\n")
+
+
+@dataclasses.dataclass
+class RunClock:
+    """Seconds since the run (this process) began: ``wall_s`` in all, ``train_s`` without the
+    time spent in test evaluations."""
+
+    started: float = dataclasses.field(default_factory=time.perf_counter)
+    excluded_s: float = 0.0
+
+    def elapsed(self) -> dict[str, float]:
+        wall = time.perf_counter() - self.started
+        return {"wall_s": wall, "train_s": wall - self.excluded_s}
+
+
+class TestProbe:
+    """The test-split evaluation of ``train.eval_every``: ``train.eval_frames`` evenly spaced
+    test frames (all when 0), loaded once, localized with the run's own config."""
+
+    def __init__(self, scene: Any, config: Config) -> None:
+        from sgl_jax import evaluate  # evaluation is the outer ring; train() needs it only here
+
+        self._evaluate = evaluate.evaluate_scene
+        frames = scene.split("test")
+        count = config.train.eval_frames or len(frames)
+        indices = np.unique(np.linspace(0, len(frames) - 1, min(count, len(frames))).round())
+        self.frames = [frames[int(i)] for i in indices]
+        self.config = config
+
+    def evaluate(self, params: model.SGLParams) -> dict[str, float]:
+        """One row of test metrics (``test_*``: medians in cm / deg, percentages)."""
+        summary = self._evaluate(params, self.frames, self.config, progress=False)["summary"]
+        return {
+            "alpha": self.config.selection.alpha,
+            "test_frames": summary["frames"],
+            "test_failures": summary["failures"],
+            "test_median_cm": summary["median_translation_cm"],
+            "test_median_deg": summary["median_rotation_deg"],
+            "test_within_5cm_5deg": summary["within_5cm_5deg"],
+            "test_within_2cm_2deg": summary["within_2cm_2deg"],
+        }
 
 
 @dataclasses.dataclass
@@ -484,9 +534,10 @@ def _finite_or_raise(metrics: dict, step: int, stage: int, manager) -> dict[str,
         good = manager.latest_step()
         where = f"checkpoint {good} in {manager.directory}" if good is not None else "none yet"
         raise TrainingDiverged(
-            f"training diverged at step {step} (stage {stage}): loss={values['loss']}, "
+            f"training diverged at or before step {step} (stage {stage}): loss={values['loss']}, "
             f"grad_norm={values['grad_norm']}; stopped without saving. Last good checkpoint: "
-            f"{where}. Fix the cause (e.g. a lower learning rate via --set) and run with --resume."
+            f"{where} (metrics are checked at log and checkpoint steps). Fix the cause (e.g. a "
+            "lower learning rate via --set) and run with --resume."
         )
     return values
 
@@ -532,6 +583,8 @@ def train(
     start = int(state.step)
     last_checkpoint = manager.latest_step()
     rates: dict[int, float] = {}
+    probe = TestProbe(scene, config) if tcfg.eval_every > 0 else None
+    run_clock = RunClock()
     bar = tqdm(total=total, initial=start, disable=not progress, unit="step", dynamic_ncols=True)
     stage1_batches = None
     stage2_batches = None
@@ -561,30 +614,49 @@ def train(
                         rates[1] = _rate(stage_clock, step)
                     stage_start, stage_clock = step, (step, time.perf_counter())
                 if step == tcfg.stage1_steps:
-                    state = start_stage(state, tcfg, 2)
+                    # Placed like the step's outputs, or the second stage-2 step recompiles.
+                    state = sharding_lib.replicate(start_stage(state, tcfg, 2), mesh)
                 host_batch = (pending or prefetch.submit(stage2_batches, step)).result()
                 pending = prefetch.submit(stage2_batches, step + 1) if step + 1 < total else None
                 step_fn = train_step_stage2
             bar.set_description(f"stage {stage}")
             batch = sharding_lib.shard_batch(host_batch, mesh)
             state, metrics = step_fn(state, batch, step_key(tcfg.seed, step), config)
-            values = _finite_or_raise(metrics, step, stage, manager)
             step += 1
             if step == stage_start + 1:  # rates exclude the stage's first (compiling) step
                 stage_clock = (step, time.perf_counter())
             bar.update(1)
-            bar.set_postfix(loss=f"{values['loss']:.4g}", refresh=False)
-            if step % tcfg.log_every == 0 or step in (start + 1, tcfg.stage1_steps, total):
-                record = dict(step=step, stage=stage, time=time.time(), **values)
-                record["learning_rate"] = float(
-                    learning_rate_schedule(tcfg, stage)(
-                        step - 1 - (0 if stage == 1 else tcfg.stage1_steps)
+            stage_end = step in (tcfg.stage1_steps, total)
+            save = step % tcfg.checkpoint_every == 0 or stage_end
+            # Metrics stay on the device between log steps (fetching them waits for the step);
+            # checking them before every save keeps every checkpoint finite.
+            if step % tcfg.log_every == 0 or step == start + 1 or stage_end or save:
+                values = _finite_or_raise(metrics, step - 1, stage, manager)
+                bar.set_postfix(loss=f"{values['loss']:.4g}", refresh=False)
+                log.write(
+                    dict(
+                        event="train",
+                        step=step,
+                        stage=stage,
+                        time=time.time(),
+                        **run_clock.elapsed(),
+                        **values,
+                        steps_per_second=_rate(stage_clock, step),
                     )
                 )
-                record["steps_per_second"] = _rate(stage_clock, step)
-                log.write(record)
-            if step % tcfg.checkpoint_every == 0 or step in (tcfg.stage1_steps, total):
+            if save:
                 last_checkpoint = save_checkpoint(manager, state, config)
+            if probe is not None and (step % tcfg.eval_every == 0 or step == total):
+                evaluated = time.perf_counter()
+                row = probe.evaluate(state.params)
+                spent = time.perf_counter() - evaluated
+                run_clock.excluded_s += spent  # time-to-accuracy counts training only
+                stage_clock = (stage_clock[0], stage_clock[1] + spent)
+                log.write(
+                    dict(event="eval", step=step, stage=stage, time=time.time())
+                    | run_clock.elapsed()
+                    | row
+                )
         if step > stage_start:
             rates[1 if step <= tcfg.stage1_steps else 2] = _rate(stage_clock, step)
     finally:

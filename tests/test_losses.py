@@ -181,6 +181,95 @@ def _mixed_prediction(rng, K, R, t):
     return coords
 
 
+def _anchored_target_np(coords_gt, valid, anchor):
+    """Per patch: the valid pixel nearest (image distance, ties: lowest channel) to ``anchor``."""
+    chosen = np.full(valid.shape[:2], -1)
+    for v in range(valid.shape[0]):
+        for u in range(valid.shape[1]):
+            ax, ay = anchor[v, u] % 8, anchor[v, u] // 8
+            best = None
+            for k in range(64):
+                if valid[v, u, k]:
+                    gap = (k % 8 - ax) ** 2 + (k // 8 - ay) ** 2
+                    if best is None or gap < best[0]:
+                        best = (gap, k)
+            if best is not None:
+                chosen[v, u] = best[1]
+    return chosen
+
+
+@pytest.mark.parametrize("rule", ["centre", "confidence"])
+def test_anchored_coordinate_loss_matches_numpy_and_its_gradient(rule):
+    rng = np.random.default_rng(10)
+    coords = rng.normal(size=(H, W, 3))
+    coords_gt = coords[:, :, None, :] + rng.normal(scale=0.4, size=(H, W, 64, 3))
+    valid = rng.random((H, W, 64)) < 0.6
+    valid[0, 0] = False  # a patch without any target
+    valid[1, 1] = False
+    valid[1, 1, 0] = True  # only the far corner has depth: it stands in for the anchor
+    coords_gt[~valid] = np.nan
+    conf = rng.random((H, W, 64))
+    anchor = (
+        np.full((H, W), losses.CENTRE_CHANNEL) if rule == "centre" else np.argmax(conf, axis=-1)
+    )
+    chosen = _anchored_target_np(coords_gt, valid, anchor)
+    assert chosen[1, 1] == 0 and chosen[0, 0] == -1
+    total, count, grad = 0.0, 0, np.zeros_like(coords)
+    for v in range(H):
+        for u in range(W):
+            k = chosen[v, u]
+            if k < 0:
+                continue
+            diff = coords[v, u] - coords_gt[v, u, k]
+            d = np.linalg.norm(diff)
+            total += _soft_clamp_np(d, CFG.coord_clamp_m)
+            count += 1
+            slope = 1.0 if d <= CFG.coord_clamp_m else 0.5 * np.sqrt(CFG.coord_clamp_m / d)
+            grad[v, u] = slope * diff / d
+    cfg = dataclasses.replace(CFG, coord_target=rule)
+
+    def loss(c, cf):
+        return losses._coordinate_terms(
+            c, jnp.float32(coords_gt), jnp.asarray(valid), cfg, losses.anchor_channels(rule, cf)
+        )[0]
+
+    value, (g, g_conf) = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))(
+        jnp.float32(coords), jnp.float32(conf)
+    )
+    np.testing.assert_allclose(value, total / count, rtol=1e-5)
+    np.testing.assert_allclose(g, grad / count, rtol=1e-4, atol=1e-6)
+    assert np.all(np.asarray(g_conf) == 0.0)  # the anchor is a stop-gradient choice
+    _, _, channel = jax.jit(losses.anchored_target_error)(
+        jnp.float32(coords), jnp.float32(coords_gt), jnp.asarray(valid), jnp.asarray(anchor)
+    )
+    has = chosen >= 0
+    np.testing.assert_array_equal(np.asarray(channel)[has], chosen[has])
+
+
+def test_centre_channel_is_the_pixel_next_to_the_patch_centre():
+    x, y = np.asarray(geometry.patch_pixel_offsets(8))[losses.CENTRE_CHANNEL] + 0.5
+    assert np.hypot(x - 4.0, y - 4.0) == pytest.approx(np.sqrt(0.5))
+
+
+def test_anchored_reprojection_loss_targets_the_anchor_pixel():
+    rng = np.random.default_rng(11)
+    K, R, t, c2w = _camera(rng)
+    cfg = dataclasses.replace(CFG, repro_clamp_px=1e4, repro_soft_clamp_px=1e4)
+    # Every point reprojects exactly onto the centre of its patch's pixel (row 1, column 6).
+    pts = np.zeros((H, W, 3))
+    for v in range(H):
+        for u in range(W):
+            pix = np.array([8 * u + 6.5, 8 * v + 1.5])
+            pts[v, u] = R.T @ (np.linalg.inv(K) @ np.r_[pix, 1.0] * 2.0 - t)
+    args = (jnp.float32(pts), jnp.float32(K), jnp.float32(c2w), cfg)
+    nearest = float(losses._reprojection_terms(*args)[0])
+    centre = jnp.full((H, W), losses.CENTRE_CHANNEL)
+    to_centre = float(losses._reprojection_terms(*args, centre)[0])
+    on_pixel = float(losses._reprojection_terms(*args, jnp.full((H, W), 1 * 8 + 6))[0])
+    assert nearest < 1e-3 and on_pixel < 1e-3
+    np.testing.assert_allclose(to_centre, np.hypot(6 - 4, 1 - 4), rtol=1e-4)
+
+
 def test_reprojection_and_confidence_losses_match_numpy():
     rng = np.random.default_rng(2)
     K, R, t, c2w = _camera(rng)

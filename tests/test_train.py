@@ -69,7 +69,8 @@ def test_first_adam_step_moves_each_weight_by_the_learning_rate():
     )
     state = train.create_train_state(params, cfg)
     grads = {"params": {"w": jnp.array([0.5, -4.0, 1e-3])}}
-    new_state, grad_norm = train._apply_gradients(state, grads, cfg, stage=1)
+    new_state, update_metrics = train._apply_gradients(state, grads, cfg, stage=1)
+    grad_norm = update_metrics["grad_norm"]
     expected = np.array([1.0, -2.0, 3.0]) - 1e-2 * np.sign([0.5, -4.0, 1e-3])
     np.testing.assert_allclose(new_state.params.variables["params"]["w"], expected, rtol=1e-4)
     np.testing.assert_allclose(float(grad_norm), np.linalg.norm([0.5, -4.0, 1e-3]), rtol=1e-6)
@@ -252,6 +253,8 @@ def test_bin_train_runs_both_stages_then_evaluates(tiny, tmp_path, capsys):
         "train.stage2_warmup_steps=0",
         "train.checkpoint_every=2",
         "train.log_every=1",
+        "train.eval_every=3",
+        "train.eval_frames=2",
         "eval.batch_size=2",
     ]
     argv = ["--scene", "tiny", "--data-root", str(root), "--workdir", str(workdir)]
@@ -265,6 +268,13 @@ def test_bin_train_runs_both_stages_then_evaluates(tiny, tmp_path, capsys):
     assert (saved["train"]["stage1_steps"], saved["train"]["stage2_steps"]) == (5, 1)
     records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
     assert {r["stage"] for r in records if "stage" in r} == {1, 2}
+    trained = [r for r in records if r["event"] == "train"]
+    assert [r["step"] for r in trained] == [1, 2, 3, 4, 5, 6]
+    assert all(r["train_s"] <= r["wall_s"] and r["learning_rate"] > 0 for r in trained)
+    # Test evaluations every 3 steps, on 2 of the 4 test frames, logged beside the losses.
+    evaluated = [r for r in records if r["event"] == "eval"]
+    assert [(r["step"], r["stage"]) for r in evaluated] == [(3, 1), (6, 2)]
+    assert all(r["test_frames"] == 2 and "test_median_cm" in r for r in evaluated)
     assert json.loads((workdir / "eval_test.json").read_text())["summary"]["frames"] == 4
     assert (
         sorted(p.name for p in (workdir / "checkpoints").iterdir() if p.name.isdigit())[-1] == "6"
