@@ -121,6 +121,7 @@ class DataConfig:
     cambridge_short_side: int = 480  # Cambridge images are rescaled to this short side (px)
     augment: bool = True  # training batches get random scale/rotation/colour jitter
     loader_threads: int = 2  # frames decoded in parallel by the prefetch thread
+    frame_cache_mb: int = 4096  # decoded training frames kept in memory (pipeline.CachedFrames)
 
 
 @dataclasses.dataclass(frozen=True)

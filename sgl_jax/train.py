@@ -565,7 +565,7 @@ def train(
     mesh = sharding_lib.make_mesh() if mesh is None else mesh
     tcfg = config.train
     total = tcfg.stage1_steps + tcfg.stage2_steps
-    frames = scene.split("train")
+    frames = pipeline.CachedFrames(scene.split("train"), config.data.frame_cache_mb << 20)
     if jax.process_index() == 0:
         config_lib.save_json(config, workdir / CONFIG_FILE)
 

@@ -5,7 +5,8 @@ import pytest
 from test_data_fixtures import write_seven_scenes
 
 from sgl_jax.config import DataConfig
-from sgl_jax.data import BatchIterator, DataError, batch_indices, make_batch, open_scene
+from sgl_jax.data import BatchIterator, DataError, batch_indices, make_batch, open_scene, pipeline
+from sgl_jax.data.records import Frame, FrameList
 
 CONFIG = DataConfig(image_height=24, image_width=32, prefetch=2, loader_threads=2)
 
@@ -87,3 +88,28 @@ def test_bad_frame_raises_or_is_skipped(tmp_path):
     skip = DataConfig(image_height=24, image_width=32, skip_bad_frames=True)
     batch = make_batch(frames, skip, 1, 0, steps[0], shuffle=False)
     assert batch["index"].tolist() == [2]  # the next loadable frame, logged
+
+
+def test_cached_frames_load_each_frame_once_within_the_budget():
+    image = np.zeros((16, 24, 3), np.uint8)
+    loads = []
+
+    def load(index: int) -> Frame:
+        loads.append(index)
+        return Frame(image + index, np.eye(3), np.eye(4), None, f"f{index}")
+
+    frames = FrameList(
+        [f"f{i}" for i in range(4)],
+        np.tile(np.eye(4), (4, 1, 1)),
+        np.tile(np.eye(3), (4, 1, 1)),
+        load,
+        (24, 16),
+        False,
+    )
+    cached = pipeline.CachedFrames(frames, max_bytes=2 * image.nbytes)  # room for two frames
+    for index in [0, 1, 2, 0, 1, 2, -1]:
+        assert cached[index].image[0, 0, 0] == index % 4
+    assert loads == [0, 1, 2, 2, 3]  # 0 and 1 are kept; 2 and 3 no longer fit
+    assert len(cached) == 4 and cached.names == frames.names and cached.image_size == (24, 16)
+    with pytest.raises(IndexError):
+        cached[4]

@@ -59,6 +59,47 @@ def _load(frames: FrameList, index: int, skip: bool) -> tuple[int, Frame]:
     raise DataError(frames.names[index], "no frame of the split could be loaded")
 
 
+class CachedFrames:
+    """A view of a :class:`FrameList` that keeps decoded frames in memory.
+
+    Decoding a 7-Scenes frame (JPEG/PNG, depth re-registration) costs more than a CPU training
+    step of the small nets, and training visits every frame many times, so frames are loaded
+    once and kept while they fit in ``max_bytes`` (later ones are loaded on every access).
+    Everything else (``names``, ``cam_to_world``, ``K(i)``, ``image_size``, ...) is the
+    wrapped list's. Thread-safe: the prefetch threads share it.
+    """
+
+    def __init__(self, frames: FrameList, max_bytes: int) -> None:
+        self._frames, self._max_bytes = frames, max_bytes
+        self._cache: dict[int, Frame] = {}
+        self._bytes = 0
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+    def __getattr__(self, name: str):
+        return getattr(self._frames, name)
+
+    def __getitem__(self, index: int) -> Frame:
+        index = int(index) % len(self) if -len(self) <= index < len(self) else index
+        with self._lock:
+            frame = self._cache.get(index)
+        if frame is not None:
+            return frame
+        frame = self._frames[index]
+        size = sum(
+            a.nbytes
+            for a in (frame.image, frame.depth, frame.sparse_pixels, frame.sparse_points)
+            if a is not None
+        )
+        with self._lock:
+            if index not in self._cache and self._bytes + size <= self._max_bytes:
+                self._cache[index] = frame
+                self._bytes += size
+        return frame
+
+
 def frame_example(
     frame: Frame,
     config: DataConfig,
