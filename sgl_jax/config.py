@@ -81,13 +81,15 @@ class LossConfig:
 
     beta: float = 100.0  # weight of L_trans in L_all
     gamma: float = 0.25  # weight of L_BA in L_all
-    sigma_px: float = 4.0  # width of the confidence target exp(-(r_k / sigma)^2)
+    # Width of the confidence target exp(-(r_k / sigma)^2); 2 px (not 4) made the argmax follow
+    # the point: pixel gap 1.77 vs 2.68 px on the synthetic scene (docs/ACCURACY.md).
+    sigma_px: float = 2.0
     confidence_weight: float = 1.0
     coord_clamp_m: float = 1.0  # robust clamp of the coordinate loss
     # Which pixel of its patch a point is trained to stand for: "nearest" (the nearest valid
     # target, anywhere in the patch), "centre" (channel 36, DSAC*'s patch-centre target) or
     # "confidence" (the confidence's stop-gradient argmax, Fine_uv). docs/DESIGN.md.
-    coord_target: str = "nearest"
+    coord_target: str = "confidence"
     # Soft-min temperature (m) over the patch's targets ("nearest" only); 0 = the hard nearest.
     coord_softmin_m: float = 0.0
     repro_clamp_px: float = 50.0  # DSAC*-style bound on reprojection errors

@@ -12,7 +12,13 @@ from sgl_jax.config import LossConfig
 from sgl_jax.pose import refine_pose
 
 H, W = 3, 4  # patches; the image is 24 x 32 px
-CFG = LossConfig(coord_clamp_m=0.5, repro_clamp_px=20.0, repro_soft_clamp_px=3.0, sigma_px=4.0)
+CFG = LossConfig(
+    coord_clamp_m=0.5,
+    repro_clamp_px=20.0,
+    repro_soft_clamp_px=3.0,
+    sigma_px=4.0,
+    coord_target="nearest",  # the NumPy references below are of the nearest-target rule
+)
 
 # Jitted once per shape (one compile instead of op-by-op dispatch keeps the file fast).
 coordinate_loss = jax.jit(losses.coordinate_loss, static_argnums=3)
