@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sgl_jax import bundles, model, train
+from sgl_jax import bundles, checkpoint, losses, model, train
 from sgl_jax.config import BundleConfig, Config, DataConfig, ModelConfig, TrainConfig
 from sgl_jax.data import open_scene, pipeline, synthetic
 
@@ -282,3 +282,42 @@ def test_bin_train_runs_both_stages_then_evaluates(tiny, tmp_path, capsys):
     # An unknown scene is one clear error line and exit status 2.
     assert train.main(["--scene", "nowhere", "--data-root", str(root)]) == 2
     assert "train:" in capsys.readouterr().err
+
+
+def _pixel_gap_px(params, frames) -> float:
+    """Median over training patches (points within 4 px of their patch) of how far the
+    confidence's pixel is from the pixel the point really projects nearest to (GT pose)."""
+    gaps = []
+    for i in range(len(frames)):
+        frame = frames[i]
+        coords, conf = model.apply(params, jnp.asarray(frame.image)[None])
+        errors, _ = losses.patch_reprojection_errors(
+            coords[0], jnp.float32(frame.K), jnp.float32(frame.cam_to_world)
+        )
+        errors = np.asarray(errors).reshape(-1, 64)
+        chosen = np.asarray(jnp.argmax(conf[0], axis=-1)).reshape(-1)
+        rows = np.arange(len(chosen))
+        inside = errors.min(axis=1) < 4.0
+        gaps.append((errors[rows, chosen] - errors.min(axis=1))[inside])
+    return float(np.median(np.concatenate(gaps)))
+
+
+def test_confidence_pixel_gap_shrinks_with_training(tiny, tmp_path):
+    """Issue 11's keypoint-point coupling on a tiny scene: with the points trained to be the
+    scene point at the confidence's pixel, the confidence's pixel moves towards where the
+    point projects as training goes on."""
+    scene, config, _ = tiny
+    cfg = dataclasses.replace(
+        config,
+        loss=dataclasses.replace(config.loss, coord_target="confidence"),
+        train=dataclasses.replace(
+            config.train, stage1_steps=200, stage2_steps=0, checkpoint_every=60, keep_checkpoints=5
+        ),
+    )
+    train.train(cfg, scene, tmp_path, progress=False)
+    frames = scene.split("train")
+    early = checkpoint.load_params(tmp_path / "checkpoints" / "60" / "params")
+    late = checkpoint.load_params(tmp_path / "checkpoints" / "200" / "params")
+    gap_early, gap_late = _pixel_gap_px(early, frames), _pixel_gap_px(late, frames)
+    print(f"pixel gap: {gap_early:.2f} px at step 60, {gap_late:.2f} px at step 200")
+    assert gap_late < 0.8 * gap_early
