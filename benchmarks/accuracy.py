@@ -58,6 +58,8 @@ def _commit() -> str:
 
 
 def _last_train_row(workdir: Path, stage: int) -> dict:
+    if not (workdir / "metrics.jsonl").exists():  # a params directory of --no-train
+        return {}
     rows = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
     rows = [r for r in rows if r.get("event", "train") == "train" and r["stage"] == stage]
     return rows[-1] if rows else {}

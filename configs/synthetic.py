@@ -10,13 +10,13 @@ def get_config(preset: str = "cpu") -> Config:
     config = Config(
         dataset="synthetic",
         model=ModelConfig(width=0.25, spatial_layers=4),
-        # alpha 0.7, the low end of the paper's 0.70-0.95: at 3000 stage-1 steps every alpha in
-        # 0.0-0.8 gave 17-25 cm / 7.6-11.6 deg on the test split with no PnP failure (the
-        # 1500-step net had failed 14/60 frames at 0.8; docs/USAGE.md, "Training").
+        # alpha 0.7, the low end of the paper's 0.70-0.95 (at 3000 stage-1 steps every alpha in
+        # 0.0-0.8 worked without a PnP failure; docs/ACCURACY.md has the sweeps).
         selection=SelectionConfig(alpha=0.7),
-        # Photometric augmentation only: the test sequence's lamp combination is in no training
-        # sequence, and the geometric part (scale/rotation) slowed convergence too much here.
-        # Measured at 600-800 stage-1 steps in docs/USAGE.md.
+        # Photometric augmentation only, and a strong one: the test sequence's lamp combination
+        # is in no training sequence (jitter 0.3 brought the test points' median error from 7.5
+        # to 6.8 cm), while the geometric part (scale/rotation) slowed convergence too much for
+        # this budget (rows syn-conf-aug-* of docs/ACCURACY.md).
         data=DataConfig(
             image_height=120,
             image_width=160,
@@ -24,12 +24,15 @@ def get_config(preset: str = "cpu") -> Config:
             aug_scale_min=1.0,
             aug_scale_max=1.0,
             aug_rotation_deg=0.0,
+            aug_brightness=0.3,
+            aug_contrast=0.3,
+            aug_saturation=0.2,
         ),
         train=TrainConfig(
             batch_size=4,
-            # 3000: the most that keeps the fresh-clone main job well inside 15 min on 2 cores;
-            # 1800 steps gave 36.6 cm, 3000 gave 19.0 cm (test median, docs/USAGE.md).
-            stage1_steps=3000,
+            # Steps are the lever (test median 19.4 cm at 3000, 12.5 cm at 5000 of a 6000-step
+            # run); 5000 is what keeps the fresh-clone main job inside 15 minutes on 2 cores.
+            stage1_steps=5000,
             stage2_steps=30,
             learning_rate=1e-3,
             warmup_steps=50,
