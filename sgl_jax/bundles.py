@@ -28,10 +28,10 @@ import chex
 import cv2
 import jax.numpy as jnp
 import numpy as np
-from tqdm.auto import tqdm
 
 from sgl_jax import geometry
 from sgl_jax.config import PAPER_PATCH_SIZE, BundleConfig
+from sgl_jax.progress import progress_bar
 from sgl_jax.retrieval import CoVisibilityRetrieval, Retrieval, frame_names, view_geometry
 
 CACHE_VERSION = 1
@@ -241,7 +241,7 @@ def compute_matches(
         return features[i]
 
     counts, chunks = [0], []
-    for a, b in tqdm(pairs.tolist(), desc="bundles: SIFT matches", leave=False):
+    for a, b in progress_bar(pairs.tolist(), desc="bundles: SIFT matches", leave=False):
         chunks.append(match_features(features_of(a), features_of(b), config))
         counts.append(len(chunks[-1][2]))
     offsets = np.cumsum(counts).astype(np.int64)

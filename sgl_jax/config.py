@@ -3,7 +3,8 @@
 Each area of the library has its own section (``ModelConfig``, ``SelectionConfig``, ...);
 ``Config`` composes them. Presets per dataset live in the repository's ``configs/`` folder
 (``configs/seven_scenes.py``, ``configs/cambridge.py``, ``configs/synthetic.py``), each
-exposing ``get_config(preset: str) -> Config``. Command lines override fields with dotted
+exposing ``get_config(preset: str) -> Config``; it is installed as the package
+``sgl_jax_configs`` and :func:`load_preset` imports it. Command lines override fields with dotted
 ``key=value`` pairs (``model.width=0.25``, ``loss.beta=50``) through :func:`override`.
 
 Names follow the paper where the paper names the quantity: ``alpha`` (the confidence ratio of
@@ -13,7 +14,7 @@ the dynamic threshold), ``beta`` and ``gamma`` (the weights in L_all), ``patch_s
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
+import importlib
 import json
 from pathlib import Path
 from typing import Any
@@ -277,24 +278,26 @@ def load_json(cls: type, path: str | Path) -> Any:
     return from_dict(cls, json.loads(Path(path).read_text()))
 
 
-CONFIGS_DIR = Path(__file__).resolve().parents[1] / "configs"
-PRESET_FILES = {
-    "7scenes": "seven_scenes.py",
-    "cambridge": "cambridge.py",
-    "synthetic": "synthetic.py",
+# configs/ at the top of the clone is installed as this package (pyproject.toml); presets are
+# found by import, so editable installs, `pip install .` and wheels work from any directory.
+PRESET_PACKAGE = "sgl_jax_configs"
+PRESET_MODULES = {
+    "7scenes": "seven_scenes",
+    "cambridge": "cambridge",
+    "synthetic": "synthetic",
 }
 
 
 def load_preset(dataset: str, preset: str = "paper") -> Config:
-    """The config of ``configs/<dataset file>.py`` for ``preset`` ("paper" or "cpu")."""
-    if dataset not in PRESET_FILES:
-        raise KeyError(f"no preset for dataset {dataset!r}; known: {sorted(PRESET_FILES)}")
-    path = CONFIGS_DIR / PRESET_FILES[dataset]
-    if not path.exists():
+    """The config of ``configs/<dataset module>.py`` for ``preset`` ("paper" or "cpu")."""
+    if dataset not in PRESET_MODULES:
+        raise KeyError(f"no preset for dataset {dataset!r}; known: {sorted(PRESET_MODULES)}")
+    name = f"{PRESET_PACKAGE}.{PRESET_MODULES[dataset]}"
+    try:
+        module = importlib.import_module(name)
+    except ModuleNotFoundError as error:
         raise FileNotFoundError(
-            f"preset file {path} is missing (configs/ ships with the repository)"
-        )
-    spec = importlib.util.spec_from_file_location(f"sgl_jax_configs_{path.stem}", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+            f"preset module {name} is not installed ({error}); reinstall the package "
+            "(pip install . or pip install -e . from the clone)"
+        ) from error
     return module.get_config(preset)

@@ -26,12 +26,12 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm.auto import tqdm
 
 from sgl_jax import geometry, keypoints, losses, metrics, model, pnp
 from sgl_jax.config import Config
 from sgl_jax.data.targets import patch_targets
 from sgl_jax.model import SGLParams
+from sgl_jax.progress import progress_bar
 
 WAYS = ("sgl", "nearest_pixel", "true_points")
 
@@ -125,7 +125,7 @@ def diagnose_frames(
     indices = range(0, len(frames), every)
     records = [
         diagnose_frame(params, frames[i], config, alpha)
-        for i in tqdm(indices, desc="diagnose", unit="frame", disable=not progress)
+        for i in progress_bar(indices, desc="diagnose", unit="frame", disable=not progress)
     ]
     summary: dict[str, Any] = {}
     for way in WAYS:

@@ -56,12 +56,12 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm.auto import tqdm
 
 from sgl_jax import api, checkpoint, keypoints, metrics, model, pnp
 from sgl_jax import config as config_lib
 from sgl_jax.config import Config
 from sgl_jax.model import SGLParams
+from sgl_jax.progress import progress_bar
 
 
 class EvaluationError(RuntimeError):
@@ -240,7 +240,7 @@ def _run(
         _batches(frames, batch_size, params.config.patch_size, skip_bad_frames, skipped),
         config.eval.prefetch,
     )
-    bar = tqdm(total=len(frames), desc="evaluate", unit="frame", disable=not progress)
+    bar = progress_bar(total=len(frames), desc="evaluate", unit="frame", disable=not progress)
     # OpenCV releases the GIL, so images of a batch solve PnP in parallel (results do not
     # depend on the order: RANSAC is seeded per call).
     pool = ThreadPoolExecutor(max_workers=max(1, config.eval.pnp_workers))

@@ -20,10 +20,10 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm.auto import tqdm
 
 from sgl_jax import geometry
 from sgl_jax.config import BundleConfig
+from sgl_jax.progress import progress_bar
 
 # Upper bound on the [chunk, N, G, 3] float32 array of one step of the overlap computation.
 _MAX_CHUNK_ELEMENTS = 1 << 23
@@ -149,7 +149,7 @@ def view_geometry(frames: Any, config: BundleConfig) -> ViewGeometry:
     depth_grid = np.zeros((n,) + grid_hw, np.float32)
     median_depth = np.zeros(n, np.float32)
     names = []
-    for i in tqdm(range(n), desc="bundles: frame geometry", leave=False):
+    for i in progress_bar(range(n), desc="bundles: frame geometry", leave=False):
         frame = frames[i]
         names.append(frame.name)
         geometry.validate_intrinsics(frame.K)
@@ -230,7 +230,7 @@ def directed_overlap(views: ViewGeometry, config: BundleConfig) -> np.ndarray:
     tolerance = jnp.float32(config.depth_tolerance)
     rows = [
         np.asarray(_overlap_rows(world[start : start + chunk], *args, tolerance, grid_hw))
-        for start in tqdm(range(0, n, chunk), desc="bundles: co-visibility", leave=False)
+        for start in progress_bar(range(0, n, chunk), desc="bundles: co-visibility", leave=False)
     ]
     return np.concatenate(rows)[:n]
 

@@ -28,7 +28,6 @@ import numpy as np
 import optax
 import orbax.checkpoint as ocp
 from jax.experimental import multihost_utils
-from tqdm.auto import tqdm
 
 from sgl_jax import bundles, checkpoint, data, keypoints, losses, model, pnp, pose
 from sgl_jax import config as config_lib
@@ -37,6 +36,7 @@ from sgl_jax.config import Config, TrainConfig
 from sgl_jax.data import augment, pipeline, synthetic, targets
 from sgl_jax.data.pgt import add_poses_argument, apply_pose_override
 from sgl_jax.data.records import LOG
+from sgl_jax.progress import progress_bar
 
 STAGES = (1, 2)
 
@@ -585,7 +585,9 @@ def train(
     rates: dict[int, float] = {}
     probe = TestProbe(scene, config) if tcfg.eval_every > 0 else None
     run_clock = RunClock()
-    bar = tqdm(total=total, initial=start, disable=not progress, unit="step", dynamic_ncols=True)
+    bar = progress_bar(
+        total=total, initial=start, disable=not progress, unit="step", dynamic_ncols=True
+    )
     stage1_batches = None
     stage2_batches = None
     prefetch = ThreadPoolExecutor(max_workers=1)

@@ -11,11 +11,11 @@ import re
 from pathlib import Path, PurePosixPath
 
 import numpy as np
-from tqdm import tqdm
 
 from sgl_jax.data.records import DataError, Frame
 from sgl_jax.data.scene import open_scene
 from sgl_jax.data.targets import scene_coordinates
+from sgl_jax.progress import progress_bar
 
 
 def cross_view_distances(frame_a: Frame, frame_b: Frame) -> np.ndarray:
@@ -91,7 +91,9 @@ def check_scene(
     rng = np.random.default_rng(0)
     valid_fractions, bound_points, distances = [], [], []
     total = len(train) + len(test)
-    with tqdm(total=total, disable=not progress, desc=f"checking {name}", unit="frame") as bar:
+    with progress_bar(
+        total=total, disable=not progress, desc=f"checking {name}", unit="frame"
+    ) as bar:
         for which, frames in (("train", train), ("test", test)):
             for index in range(len(frames)):
                 bar.update(1)
@@ -113,7 +115,7 @@ def check_scene(
                     take = rng.choice(len(points), min(points_per_frame, len(points)), False)
                     bound_points.append(np.asarray(points)[take])
     if train.has_depth:
-        for a, b in tqdm(
+        for a, b in progress_bar(
             neighbour_pairs(train.names, pair_gap, max_pairs),
             disable=not progress,
             desc="cross-view check",

@@ -24,11 +24,11 @@ from pathlib import Path
 import cv2
 import jax
 import numpy as np
-from tqdm import tqdm
 
 from sgl_jax import geometry
 from sgl_jax.data import dsac_layout
 from sgl_jax.data.records import DataError, Frame, FrameList, Problems, read_color
+from sgl_jax.progress import progress_bar
 
 # name -> (COLMAP model id, number of parameters); ids and counts of COLMAP's camera_models.h.
 CAMERA_MODELS: dict[str, tuple[int, int]] = {
@@ -706,7 +706,7 @@ def import_colmap(
     seen: dict[str, str] = {}
     counts = {}
     for which, split in splits.items():
-        for index in tqdm(range(len(split.names)), desc=f"import {which}", unit="image"):
+        for index in progress_bar(range(len(split.names)), desc=f"import {which}", unit="image"):
             name = split.names[index].replace("/", "-")
             if name in seen:
                 raise ValueError(

@@ -23,10 +23,10 @@ import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm import tqdm
 
 from sgl_jax.data.seven_scenes import COLOR_FOCAL, DEPTH_FOCAL, SPLIT_FILES, camera_intrinsics
 from sgl_jax.geometry import PIXEL_CENTER_OFFSET
+from sgl_jax.progress import progress_bar
 
 _UP = np.array([0.0, 0.0, 1.0])  # the room's world frame has z up
 
@@ -571,7 +571,7 @@ def make_scene(
     render_start = time.perf_counter()
     with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
         futures = [pool.submit(write, job) for job in jobs]
-        for future in tqdm(
+        for future in progress_bar(
             as_completed(futures),
             total=len(futures),
             disable=not progress,
