@@ -34,9 +34,10 @@ Public API (``bin/eval`` and the end of ``bin/train`` call these)::
     write_figures(result, frames, params, config, directory) -> list[Path]   (matplotlib)
     write_sweep_figure(sweep, directory) -> Path;  parse_sweep("0.5:0.99:0.05") -> [alphas]
 
-Failures are never dropped: a failed PnP is a frame with infinite errors; a frame that cannot
-be loaded raises :class:`EvaluationError` naming it, or with ``skip_bad_frames`` is listed
-under ``"skipped"`` (and counted by ``bin/eval``).
+Failures are never dropped: a failed PnP is a frame with infinite errors, and so is a frame
+that cannot be loaded (its record carries ``"error"``, the file and problem; its predicted
+pose is NaN). With ``skip_bad_frames`` such a frame is instead left out of the statistics and
+listed under ``"skipped"``. Neither stops the run.
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ import dataclasses
 import json
 import math
 import queue
+import sys
 import threading
 import time
 from collections.abc import Iterator, Sequence
@@ -116,13 +118,9 @@ def _frame_name(frames: Sequence, index: int) -> str:
 
 
 def _batches(
-    frames: Sequence,
-    batch_size: int,
-    patch_size: int,
-    skip_bad_frames: bool,
-    skipped: list[dict],
+    frames: Sequence, batch_size: int, patch_size: int, unusable: list[dict]
 ) -> Iterator[_Batch]:
-    """Fixed-size batches of frames; bad frames raise or (``skip_bad_frames``) are recorded.
+    """Fixed-size batches of frames; a frame that cannot be used is appended to ``unusable``.
 
     Images are cropped at the bottom/right to whole patches (``api.crop_to_patches``, K
     unchanged); every image must then have the first good frame's size (one batch, one shape).
@@ -157,13 +155,9 @@ def _batches(
                     f"(cropped to {shape[:2]}); one scene must have one image size"
                 )
         except Exception as error:  # noqa: BLE001 - every load failure is reported by name
-            name = _frame_name(frames, index)
-            if not skip_bad_frames:
-                raise EvaluationError(
-                    f"test frame {index} ({name}) cannot be used: {error} "
-                    "(pass --skip-bad-frames to skip and count such frames)"
-                ) from error
-            skipped.append({"index": index, "name": name, "error": str(error)})
+            unusable.append(
+                {"index": index, "name": _frame_name(frames, index), "error": str(error)}
+            )
             continue
         pending.append((index, frame, image))
         if len(pending) == batch_size:
@@ -235,10 +229,9 @@ def _run(
     alpha_array = jnp.asarray(np.asarray(alphas, dtype=np.float32))
     chex.assert_rank(alpha_array, 1)
     records: list[list[dict]] = [[] for _ in alphas]
-    skipped: list[dict] = []
+    unusable: list[dict] = []
     batches = _prefetch(
-        _batches(frames, batch_size, params.config.patch_size, skip_bad_frames, skipped),
-        config.eval.prefetch,
+        _batches(frames, batch_size, params.config.patch_size, unusable), config.eval.prefetch
     )
     bar = progress_bar(total=len(frames), desc="evaluate", unit="frame", disable=not progress)
     # OpenCV releases the GIL, so images of a batch solve PnP in parallel (results do not
@@ -276,8 +269,46 @@ def _run(
         bar.close()
         pool.shutdown(wait=True, cancel_futures=True)
     if start is None:
-        raise EvaluationError(f"no test frame of {len(frames)} could be loaded: {skipped[:3]}")
-    return records, skipped, time.perf_counter() - start
+        raise EvaluationError(f"no test frame of {len(frames)} could be loaded: {unusable[:3]}")
+    elapsed = time.perf_counter() - start
+    if skip_bad_frames:
+        return records, unusable, elapsed
+    for per_alpha in records:
+        per_alpha.extend(_unusable_record(frames, bad) for bad in unusable)
+        per_alpha.sort(key=lambda record: record["index"])
+    return records, [], elapsed
+
+
+def _unusable_record(frames: Sequence, bad: dict) -> dict:
+    """The record of a frame that could not be loaded: a failure, with the problem named."""
+    poses = getattr(frames, "cam_to_world", None)
+    gt = poses[bad["index"]] if poses is not None else np.full((4, 4), np.nan)
+    return {
+        "name": bad["name"],
+        "index": bad["index"],
+        "success": False,
+        "translation_error_cm": math.inf,
+        "rotation_error_deg": math.inf,
+        "inliers": 0,
+        "kept": 0,
+        "network_ms": 0.0,
+        "pnp_ms": 0.0,
+        "cam_to_world": np.full((4, 4), np.nan).tolist(),
+        "gt_cam_to_world": np.asarray(gt, np.float64).tolist(),
+        "error": bad["error"],
+    }
+
+
+def print_bad_frames(result: dict, name: str, stream: Any = None) -> None:
+    """Names the test frames of an :func:`evaluate_scene` result that could not be loaded
+    (counted as failures, or left out with ``skip_bad_frames``) on ``stream`` (stderr)."""
+    stream = sys.stderr if stream is None else stream
+    failed = [r for r in result["frames"] if "error" in r]
+    for what, bad in (("counted as failures", failed), ("left out", result["skipped"])):
+        if bad:
+            print(f"{name}: {len(bad)} bad test frame(s) {what}:", file=stream)
+            for record in bad:
+                print(f"  {record['name']}: {record['error']}", file=stream)
 
 
 def _timed_pnp(points3d, points2d, mask, K, config) -> tuple[pnp.PnPResult, float]:
@@ -602,12 +633,13 @@ def write_figures(
             title=f"{tag}: per-frame errors",
         ),
     ]
-    count = min(config.eval.saliency_frames, len(per_frame))
-    picked = [per_frame[i] for i in np.linspace(0, len(per_frame) - 1, count).round().astype(int)]
+    loaded = [r for r in per_frame if "error" not in r]  # unloadable frames have no image
+    count = min(config.eval.saliency_frames, len(loaded))
+    picked = [loaded[i] for i in np.linspace(0, len(loaded) - 1, count).round().astype(int)]
     subset = [frames[record["index"]] for record in picked]
     alpha = jnp.asarray([result["alpha"]], jnp.float32)
     # The evaluation's own jitted network and selection, at its batch size: no new compile.
-    for batch in _batches(subset, result["batch_size"], params.config.patch_size, False, []):
+    for batch in _batches(subset, result["batch_size"], params.config.patch_size, []):
         _, conf = _network(params, batch.images)
         kp = _select(conf, alpha)
         conf, pixels, mask = jax.device_get((conf, kp.pixels[0], kp.mask[0]))

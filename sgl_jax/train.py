@@ -15,7 +15,6 @@ import dataclasses
 import functools
 import json
 import math
-import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -33,8 +32,7 @@ from sgl_jax import bundles, checkpoint, data, keypoints, losses, model, pnp, po
 from sgl_jax import config as config_lib
 from sgl_jax import sharding as sharding_lib
 from sgl_jax.config import Config, TrainConfig
-from sgl_jax.data import augment, pipeline, synthetic, targets
-from sgl_jax.data.pgt import add_poses_argument, apply_pose_override
+from sgl_jax.data import augment, pipeline, targets
 from sgl_jax.data.records import LOG
 from sgl_jax.progress import progress_bar
 
@@ -455,6 +453,51 @@ def restore_checkpoint(
     return None
 
 
+def checkpoint_train_config(manager: ocp.CheckpointManager, step: int) -> TrainConfig | None:
+    """The ``train`` section of the config saved with checkpoint ``step`` (``None``: none)."""
+    try:
+        saved = manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))[
+            "config"
+        ]
+    except Exception as error:  # noqa: BLE001 - orbax raises many types for a missing item
+        LOG.warning("checkpoint %d has no readable config (%s)", step, error)
+        return None
+    return config_lib.from_dict(TrainConfig, saved.get("train", {}))
+
+
+def resume_stages(done: TrainConfig, requested: TrainConfig, step: int) -> tuple[TrainConfig, str]:
+    """Stage lengths of a run resumed at global ``step``: ``requested`` with its finished
+    stages kept as ``done`` (the checkpoint's config) ran them, and one line saying so.
+
+    The requested total (``stage1_steps + stage2_steps``) is kept. A checkpoint inside stage 1
+    takes the requested split (stage 1 ending no earlier than ``step``); once stage 1 is
+    finished (``step >= done.stage1_steps``) it keeps its length and stage 2 takes the rest.
+    A run never goes back to an earlier stage. Raises ``ValueError`` if ``step`` is past the
+    requested total.
+    """
+    total = requested.stage1_steps + requested.stage2_steps
+    if step > total:
+        raise ValueError(
+            f"the checkpoint is at step {step}, past the requested {total} steps; ask for at "
+            f"least {step} (--steps) or start a new workdir"
+        )
+    if step < done.stage1_steps:
+        stage1 = max(requested.stage1_steps, step)
+        where = f"in stage 1 (was {done.stage1_steps} steps)"
+    else:
+        stage1 = done.stage1_steps
+        where = f"after stage 1 (finished at step {stage1}, kept)"
+    stage2 = total - stage1
+    plan = dataclasses.replace(requested, stage1_steps=stage1, stage2_steps=stage2)
+    if step == total:
+        what = "nothing left to train"
+    elif step < stage1:
+        what = f"stage 1 runs to step {stage1}, then stage 2 for {stage2} steps"
+    else:
+        what = f"stage 2 runs to step {total} ({stage2} steps in all)"
+    return plan, f"resuming at step {step} {where}: {what}"
+
+
 # ----------------------------------------------------------------------------- the loop
 
 
@@ -519,13 +562,15 @@ class TestProbe:
 
 @dataclasses.dataclass
 class TrainResult:
-    """What :func:`train` ends with: the final state, where it is saved and the step rates."""
+    """What :func:`train` ends with: the final state, where it is saved, the step rates and
+    the config it ran."""
 
     state: TrainState
     workdir: Path
     last_checkpoint: int | None
     steps_per_second: dict[int, float]
     resumed_from: int | None
+    config: Config  # the run's config; a resume may have changed its stage lengths
 
 
 def _finite_or_raise(metrics: dict, step: int, stage: int, manager) -> dict[str, float]:
@@ -563,21 +608,29 @@ def train(
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     mesh = sharding_lib.make_mesh() if mesh is None else mesh
-    tcfg = config.train
-    total = tcfg.stage1_steps + tcfg.stage2_steps
-    frames = pipeline.CachedFrames(scene.split("train"), config.data.frame_cache_mb << 20)
-    if jax.process_index() == 0:
-        config_lib.save_json(config, workdir / CONFIG_FILE)
+    frames = pipeline.CachedFrames(
+        data.drop_bad_frames(scene.split("train"), config.data), config.data.frame_cache_mb << 20
+    )
 
     center = targets.mean_scene_coordinate(frames)
-    params = model.init_params(jax.random.PRNGKey(tcfg.seed), config.model, center)
-    state = create_train_state(params, tcfg)
-    manager = checkpoint_manager(workdir, tcfg)
+    params = model.init_params(jax.random.PRNGKey(config.train.seed), config.model, center)
+    state = create_train_state(params, config.train)
+    manager = checkpoint_manager(workdir, config.train)
     resumed_from = None
     if resume:
         restored = restore_checkpoint(manager, state)
-        if restored is not None:
+        if restored is None:
+            print(f"no usable checkpoint in {manager.directory}; starting at step 0")
+        else:
             state, resumed_from = restored
+            done = checkpoint_train_config(manager, resumed_from) or config.train
+            stages, note = resume_stages(done, config.train, resumed_from)
+            config = dataclasses.replace(config, train=stages)
+            print(note, flush=True)
+    tcfg = config.train
+    total = tcfg.stage1_steps + tcfg.stage2_steps
+    if jax.process_index() == 0:
+        config_lib.save_json(config, workdir / CONFIG_FILE)
     state = sharding_lib.replicate(state, mesh)
     log = MetricsLog(workdir / METRICS_FILE)
     start = int(state.step)
@@ -667,162 +720,10 @@ def train(
         if stage1_batches is not None:
             stage1_batches.close()
         manager.close()
-    return TrainResult(state, workdir, last_checkpoint, rates, resumed_from)
+    return TrainResult(state, workdir, last_checkpoint, rates, resumed_from, config)
 
 
 def _rate(clock: tuple[int, float], step: int) -> float:
     first, started = clock
     elapsed = time.perf_counter() - started
     return (step - first) / elapsed if elapsed > 0 and step > first else 0.0
-
-
-# ----------------------------------------------------------------------------- command line
-
-SEVEN_SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")
-CAMBRIDGE = ("KingsCollege", "OldHospital", "ShopFacade", "StMarysChurch", "GreatCourt", "Street")
-SYNTHETIC_SCENE = "synthetic"
-
-
-def scale_steps(config: Config, steps: int) -> Config:
-    """``config`` with ``steps`` total steps split between the stages in the preset's ratio."""
-    if steps < 1:
-        raise ValueError(f"--steps must be positive, got {steps}")
-    s1, s2 = config.train.stage1_steps, config.train.stage2_steps
-    stage1 = round(steps * s1 / (s1 + s2)) if s1 + s2 else steps
-    train_cfg = dataclasses.replace(config.train, stage1_steps=stage1, stage2_steps=steps - stage1)
-    return dataclasses.replace(config, train=train_cfg)
-
-
-def prepare_scene(name: str, data_root: str | Path | None, progress: bool = True) -> Any:
-    """Opens scene ``name``; ``synthetic`` is rendered first (small preset) if it is absent."""
-    if name == SYNTHETIC_SCENE:
-        folder = data.data_root(data_root) / SYNTHETIC_SCENE
-        if not (folder / "TrainSplit.txt").exists():
-            print(f"writing the synthetic scene to {folder}")
-            synthetic.make_scene(folder, "small", seed=0, progress=progress)
-        return data.open_scene(str(folder.absolute()))
-    return data.open_scene(name, data_root)
-
-
-def dataset_of(name: str, scene: Any) -> str:
-    """The preset family of a scene: by name for the known scenes, else by its layout.
-
-    DSAC*/ACE and COLMAP scenes take the 7-Scenes preset when their training frames carry
-    dense depth (an RGB-D capture) and the Cambridge one otherwise (SfM points only).
-    """
-    if name == SYNTHETIC_SCENE:
-        return "synthetic"
-    if name in SEVEN_SCENES:
-        return "7scenes"
-    if name in CAMBRIDGE:
-        return "cambridge"
-    if scene.layout in ("dsac", "colmap"):
-        return "7scenes" if scene.split("train").has_depth else "cambridge"
-    return scene.layout
-
-
-def run_config(
-    dataset: str,
-    workdir: Path,
-    *,
-    preset: str,
-    steps: int | None,
-    resume: bool,
-    overrides: tuple[str, ...] = (),
-) -> Config:
-    """The run's Config: the saved one when resuming a workdir that has it, else the preset;
-    then ``overrides`` (``key=value``) and ``steps``."""
-    saved = workdir / CONFIG_FILE
-    if resume and saved.exists():
-        config = config_lib.load_json(Config, saved)
-    else:
-        config = config_lib.load_preset(dataset, preset)
-    config = config_lib.override(config, list(overrides))
-    return scale_steps(config, steps) if steps is not None else config
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``bin/train``: train a scene, then evaluate its test split; returns the exit code."""
-    import argparse
-
-    parser = argparse.ArgumentParser(prog="train", description=__doc__.split("\n")[0])
-    parser.add_argument("--scene", required=True, help="fire, KingsCollege, synthetic, ...")
-    parser.add_argument("--data-root", default=None, help="default: $SGL_DATA, else ./data")
-    parser.add_argument("--workdir", default=None, help="default: runs/SCENE")
-    parser.add_argument(
-        "--preset",
-        choices=("cpu", "paper"),
-        default=None,
-        help="default: cpu on a CPU-only machine, paper with a GPU/TPU",
-    )
-    parser.add_argument("--steps", type=int, default=None, help="total steps, both stages")
-    parser.add_argument("--resume", action="store_true", help="continue the newest checkpoint")
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="config override, e.g. train.batch_size=8",
-    )
-    parser.add_argument("--no-eval", action="store_true", help="skip the test evaluation")
-    add_poses_argument(parser)
-    args = parser.parse_args(argv)
-
-    sharding_lib.maybe_initialize_distributed()
-    preset = args.preset or ("cpu" if jax.default_backend() == "cpu" else "paper")
-    workdir = Path(args.workdir or Path("runs") / Path(args.scene).name)
-    try:
-        scene = apply_pose_override(prepare_scene(args.scene, args.data_root), *args.poses)
-        config = run_config(
-            dataset_of(args.scene, scene),
-            workdir,
-            preset=preset,
-            steps=args.steps,
-            resume=args.resume,
-            overrides=tuple(args.overrides),
-        )
-    except (FileNotFoundError, KeyError, ValueError) as error:
-        print(f"train: {error}", file=sys.stderr)
-        return 2
-    print(
-        f"training {scene.name} ({config.dataset}, preset {preset}): "
-        f"{config.train.stage1_steps} + {config.train.stage2_steps} steps, "
-        f"batch {config.train.batch_size} on {jax.device_count()} device(s); workdir {workdir}"
-    )
-    started = time.perf_counter()
-    try:
-        result = train(config, scene, workdir, resume=args.resume)
-    except TrainingDiverged as error:
-        print(f"train: {error}", file=sys.stderr)
-        return 1
-    rates = ", ".join(
-        f"stage {k}: {v:.2f} steps/s" for k, v in sorted(result.steps_per_second.items())
-    )
-    print(
-        f"trained in {time.perf_counter() - started:.0f} s ({rates}); "
-        f"checkpoint {result.last_checkpoint} in {workdir / CHECKPOINT_DIR}"
-    )
-    if args.no_eval:
-        return 0
-    summary = evaluate_test_split(result.state.params, scene, config, workdir)
-    print(format_summary(summary))
-    return 0
-
-
-def evaluate_test_split(params: model.SGLParams, scene: Any, config: Config, workdir: Path) -> dict:
-    """Evaluates the test split (``sgl_jax.evaluate``); writes ``<workdir>/eval_test.json``."""
-    from sgl_jax import evaluate
-
-    result = evaluate.evaluate_scene(params, scene, config)
-    evaluate.write_json(result, workdir / "eval_test.json")
-    return result["summary"]
-
-
-def format_summary(summary: dict) -> str:
-    """One line: median cm / deg, percent within 5 cm / 5 deg, frames and failures."""
-    return (
-        f"test: median {summary['median_translation_cm']:.2f} cm / "
-        f"{summary['median_rotation_deg']:.2f} deg, {summary['within_5cm_5deg']:.1f}% within "
-        f"5 cm / 5 deg ({summary['frames']} frames, {summary['failures']} failures)"
-    )

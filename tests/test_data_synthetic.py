@@ -170,4 +170,5 @@ def test_command_line_tools_write_and_check_a_scene(tmp_path):
         capture_output=True,
         text=True,
     )
-    assert missing.returncode == 1 and str(tmp_path / "nope") in missing.stderr
+    assert missing.returncode == 2 and str(tmp_path / "nope") in missing.stderr
+    assert "Traceback" not in missing.stderr

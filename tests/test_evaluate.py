@@ -1,12 +1,9 @@
 """Batch evaluation against unbatched predict, the alpha sweep's single forward, bin/eval."""
 
 import dataclasses
-import importlib.machinery
-import importlib.util
 import json
 import math
 import shutil
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -206,12 +203,9 @@ def test_diagnosis_matches_numpy_and_true_points_give_the_true_pose(params, fram
 
 
 def _bin_eval():
-    path = Path(__file__).resolve().parents[1] / "bin" / "eval"
-    loader = importlib.machinery.SourceFileLoader("bin_eval", str(path))
-    spec = importlib.util.spec_from_loader("bin_eval", loader)
-    module = importlib.util.module_from_spec(spec)
-    loader.exec_module(module)
-    return module.main
+    from sgl_jax.cli.eval import main
+
+    return main
 
 
 @pytest.fixture(scope="module")

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from sgl_jax import bundles, checkpoint, losses, model, train
+from sgl_jax.cli import train as train_cli
 from sgl_jax.config import BundleConfig, Config, DataConfig, ModelConfig, TrainConfig
 from sgl_jax.data import open_scene, pipeline, synthetic
 
@@ -135,22 +136,22 @@ def test_stage2_batches_and_steps_lower_the_loss(tiny, tmp_path):
 
 def test_scale_steps_keeps_the_preset_ratio_and_run_config_reads_saved_config(tmp_path):
     config = Config(train=TrainConfig(stage1_steps=1500, stage2_steps=100))
-    scaled = train.scale_steps(config, 160)
+    scaled = train_cli.scale_steps(config, 160)
     assert (scaled.train.stage1_steps, scaled.train.stage2_steps) == (150, 10)
     with pytest.raises(ValueError, match="--steps"):
-        train.scale_steps(config, 0)
-    fresh = train.run_config("synthetic", tmp_path, preset="cpu", steps=None, resume=True)
+        train_cli.scale_steps(config, 0)
+    fresh = train_cli.run_config("synthetic", tmp_path, preset="cpu", steps=None, resume=True)
     assert fresh.dataset == "synthetic"
     from sgl_jax import config as config_lib
 
     saved = config_lib.override(fresh, ["train.batch_size=6"])
     config_lib.save_json(saved, tmp_path / train.CONFIG_FILE)
-    resumed = train.run_config(
+    resumed = train_cli.run_config(
         "synthetic", tmp_path, preset="cpu", steps=None, resume=True, overrides=("train.seed=3",)
     )
     assert resumed.train.batch_size == 6 and resumed.train.seed == 3
-    assert train.dataset_of("fire", None) == "7scenes"
-    assert train.dataset_of("KingsCollege", None) == "cambridge"
+    assert train_cli.dataset_of("fire", None) == "7scenes"
+    assert train_cli.dataset_of("KingsCollege", None) == "cambridge"
 
 
 @pytest.mark.parametrize("with_depth, expected", [(True, "7scenes"), (False, "cambridge")])
@@ -170,7 +171,7 @@ def test_own_scenes_pick_the_preset_by_their_depth(tmp_path, with_depth, expecte
         )
     scene = open_scene("mine", tmp_path)
     assert scene.layout == "dsac"
-    assert train.dataset_of("mine", scene) == expected
+    assert train_cli.dataset_of("mine", scene) == expected
 
 
 def _matchless_table(frames) -> bundles.BundleTable:
@@ -260,7 +261,7 @@ def test_bin_train_runs_both_stages_then_evaluates(tiny, tmp_path, capsys):
     argv = ["--scene", "tiny", "--data-root", str(root), "--workdir", str(workdir)]
     argv += [arg for item in tiny_sets for arg in ("--set", item)]
     # --steps 6 keeps the 7-Scenes cpu preset's stage ratio (10:1): 5 + 1 steps.
-    assert train.main(argv + ["--steps", "6"]) == 0
+    assert train_cli.main(argv + ["--steps", "6"]) == 0
     out = capsys.readouterr().out
     assert "training tiny (7scenes, preset cpu): 5 + 1 steps, batch 2" in out
     assert "test: median" in out and "(4 frames," in out
@@ -280,7 +281,7 @@ def test_bin_train_runs_both_stages_then_evaluates(tiny, tmp_path, capsys):
         sorted(p.name for p in (workdir / "checkpoints").iterdir() if p.name.isdigit())[-1] == "6"
     )
     # An unknown scene is one clear error line and exit status 2.
-    assert train.main(["--scene", "nowhere", "--data-root", str(root)]) == 2
+    assert train_cli.main(["--scene", "nowhere", "--data-root", str(root)]) == 2
     assert "train:" in capsys.readouterr().err
 
 

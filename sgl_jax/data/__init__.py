@@ -3,7 +3,7 @@
 from sgl_jax.data.augment import augment_frame, output_size
 from sgl_jax.data.check import check_scene
 from sgl_jax.data.pipeline import BatchIterator, batch_indices, frame_example, make_batch
-from sgl_jax.data.records import DataError, Frame, FrameList, Scene
+from sgl_jax.data.records import DataError, Frame, FrameList, Scene, drop_bad_frames
 from sgl_jax.data.scene import data_root, detect_layout, find_scene, open_scene
 from sgl_jax.data.synthetic import make_scene
 from sgl_jax.data.targets import (
@@ -24,6 +24,7 @@ __all__ = [
     "check_scene",
     "data_root",
     "detect_layout",
+    "drop_bad_frames",
     "find_scene",
     "frame_example",
     "make_batch",

@@ -694,8 +694,9 @@ def import_colmap(
     test_every: int | None = None,
     test_list: str | Path | None = None,
     short_side: int | None = None,
-) -> dict[str, int]:
-    """Writes a COLMAP model as a DSAC*/ACE-layout scene at ``out``; returns frames per split.
+) -> dict[str, list[str]]:
+    """Writes a COLMAP model as a DSAC*/ACE-layout scene at ``out``; returns the frame names
+    written per split.
 
     Distorted or resized (``short_side``, as in :func:`open_colmap`) images are written as
     PNG; the others are copied unchanged. Each frame gets its pose, full 3x3 K and ``sparse/``
@@ -704,7 +705,7 @@ def import_colmap(
     out = Path(out)
     splits = _open_splits(model_dir, images_dir, problems, test_every, test_list, short_side)
     seen: dict[str, str] = {}
-    counts = {}
+    written: dict[str, list[str]] = {}
     for which, split in splits.items():
         for index in progress_bar(range(len(split.names)), desc=f"import {which}", unit="image"):
             name = split.names[index].replace("/", "-")
@@ -725,5 +726,5 @@ def import_colmap(
                 sparse_pixels=frame.sparse_pixels,
                 sparse_points=frame.sparse_points,
             )
-        counts[which] = len(split.names)
-    return counts
+        written[which] = [name.replace("/", "-") for name in split.names]
+    return written

@@ -11,11 +11,14 @@ from __future__ import annotations
 import dataclasses
 import logging
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import chex
 import cv2
 import numpy as np
+
+from sgl_jax.config import DataConfig
 
 LOG = logging.getLogger("sgl_jax.data")
 
@@ -126,6 +129,59 @@ class FrameList:
     def K(self, index: int) -> np.ndarray:
         """Intrinsics [3, 3] float64 of frame ``index`` (no image is read)."""
         return self._intrinsics[index].copy()
+
+    def subset(self, indices: Sequence[int]) -> FrameList:
+        """The frames at ``indices`` (in that order) as a FrameList of their own."""
+        indices = [int(i) for i in indices]
+        return FrameList(
+            [self.names[i] for i in indices],
+            self.cam_to_world[indices],
+            self._intrinsics[indices],
+            lambda i: self._load(indices[i]),
+            self.image_size,
+            self.has_depth,
+        )
+
+
+def drop_bad_frames(frames: FrameList, config: DataConfig, progress: bool = True) -> FrameList:
+    """``frames`` without those that fail to load, when ``config.skip_bad_frames`` is set.
+
+    Every frame is loaded once (``config.loader_threads`` threads) so that a bad one is left
+    out before anything samples the split; each is logged by name and problem and the count
+    is logged at the end. Without the option ``frames`` comes back unchanged (nothing read):
+    the first bad frame then raises its :class:`DataError` where it is used.
+    """
+    if not config.skip_bad_frames:
+        return frames
+
+    def problem(index: int) -> DataError | None:
+        try:
+            frames[index]
+        except DataError as error:
+            return error
+        return None
+
+    from sgl_jax.progress import progress_bar
+
+    with ThreadPoolExecutor(max_workers=max(1, config.loader_threads)) as pool:
+        found = list(
+            progress_bar(
+                pool.map(problem, range(len(frames))),
+                total=len(frames),
+                desc="checking frames",
+                unit="frame",
+                disable=not progress,
+                leave=False,
+            )
+        )
+    bad = [i for i, error in enumerate(found) if error is not None]
+    for i in bad:
+        LOG.warning("leaving out bad frame %s: %s", frames.names[i], found[i])
+    if bad:
+        LOG.warning("left out %d bad frame(s) of %d (data.skip_bad_frames)", len(bad), len(frames))
+    if len(bad) == len(frames):
+        raise DataError(frames.names[0], "no frame of the split could be loaded")
+    return frames.subset([i for i, error in enumerate(found) if error is None]) if bad else frames
 
 
 @dataclasses.dataclass

@@ -1,0 +1,50 @@
+"""``bin/check-data`` / ``sgl-check-data``: is my data set up right?
+
+    bin/check-data --scene NAME [--data-root DIR] [--json FILE] [--debug]
+
+Loads every frame of the scene and prints a JSON report: frame counts, image size, K, the
+valid-depth fraction, scene bounds, a cross-view depth check and every bad file with its
+problem. Exit status 2 when the scene cannot be opened.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from sgl_jax.cli import common
+from sgl_jax.data.check import check_scene
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``bin/check-data``: print (and optionally write) the scene's report."""
+    parser = argparse.ArgumentParser(
+        prog="check-data",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--scene", required=True, help="scene name, e.g. chess or KingsCollege")
+    parser.add_argument("--data-root", help="data root (default: $SGL_DATA, else ./data)")
+    parser.add_argument("--depth-dir", help="7-Scenes depth already rendered in the colour camera")
+    parser.add_argument("--json", help="also write the report to this file")
+    parser.add_argument("--pairs", type=int, default=20, help="frame pairs to compare")
+    parser.add_argument("--pair-gap", type=int, default=10, help="frames between a pair's two")
+    common.add_debug_flag(parser)
+    args = parser.parse_args(argv)
+
+    def body() -> int:
+        report = check_scene(
+            args.scene,
+            args.data_root,
+            depth_dir=args.depth_dir,
+            max_pairs=args.pairs,
+            pair_gap=args.pair_gap,
+        )
+        text = json.dumps(report, indent=2)
+        print(text)
+        if args.json:
+            Path(args.json).write_text(text + "\n")
+        return common.EXIT_OK
+
+    return common.run("check-data", body, args.debug)

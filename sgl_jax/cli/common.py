@@ -1,0 +1,90 @@
+"""What every command-line tool shares: XLA's CPU set-up, the ``--debug`` flag, and bad input
+answered by one ``PROG: error: ...`` line and exit status 2 instead of a traceback."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import traceback
+from collections.abc import Callable
+from pathlib import Path
+
+from sgl_jax import runtime
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+
+# Exceptions that mean "the input is wrong" (files, flags, config keys, data): exit 2.
+# DataError and config errors are ValueError/KeyError subclasses.
+BAD_INPUT: tuple[type[BaseException], ...] = (OSError, KeyError, ValueError)
+
+
+class BadInput(Exception):
+    """Input a tool rejects with this exact message (exit status 2)."""
+
+
+def add_debug_flag(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--debug", action="store_true", help="show the Python traceback of an error"
+    )
+
+
+def message(error: BaseException) -> str:
+    """The error's text without KeyError's quotes, or its type when it has none."""
+    if isinstance(error, KeyError) and error.args:
+        return str(error.args[0])
+    if isinstance(error, OSError) and error.filename is not None and error.strerror:
+        return f"{error.filename}: {error.strerror}"
+    return str(error) or type(error).__name__
+
+
+def run(
+    prog: str,
+    body: Callable[[], int],
+    debug: bool,
+    bad_input: tuple[type[BaseException], ...] = (),
+    failures: tuple[type[BaseException], ...] = (),
+) -> int:
+    """``body()``'s exit code; errors become one line on stderr (``debug``: also the traceback).
+
+    ``BAD_INPUT`` + ``bad_input`` and :class:`BadInput` exit 2, ``failures`` (e.g. a diverged
+    training) exit 1 with their message, anything else exits 1 naming its type.
+    """
+    runtime.configure_xla_for_cpu()  # before JAX starts its backend (console scripts too)
+    try:
+        return body()
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+    except (BadInput, *BAD_INPUT, *bad_input) as error:
+        _print(prog, f"error: {message(error)}", debug)
+        return EXIT_BAD_INPUT
+    except failures as error:
+        _print(prog, message(error), debug)
+        return EXIT_FAILED
+    except Exception as error:  # noqa: BLE001 - a tool never ends in a bare traceback
+        _print(
+            prog,
+            f"failed: {type(error).__name__}: {message(error)} (--debug shows the traceback)",
+            debug,
+        )
+        return EXIT_FAILED
+
+
+def _print(prog: str, text: str, debug: bool) -> None:
+    if debug:
+        traceback.print_exc()
+    print(f"{prog}: {text}", file=sys.stderr)
+
+
+def writable_dir(path: str | Path, what: str) -> Path:
+    """``path`` created if needed and checked writable; else :class:`BadInput` naming it."""
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".sgl_write_test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as error:
+        reason = error.strerror or type(error).__name__
+        raise BadInput(f"cannot write to the {what} {path}: {reason}") from None
+    return path
