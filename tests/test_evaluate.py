@@ -281,14 +281,25 @@ def test_bin_eval_bad_frame_and_missing_test_split(workdir, data_root, tmp_path,
     main = _bin_eval()
     args = ["--scene", "broken", "--workdir", str(workdir), "--data-root", str(tmp_path / "data")]
     args += ["--json", str(tmp_path / "b.json"), "--batch", str(BATCH), "--quiet"]
-    assert main(args) != 0
+    # The bad frame is a failure of that frame: counted, named, the run goes on.
+    assert main(args) == 0
     err = capsys.readouterr().err
-    assert "frame-000003.color.png" in err and "--skip-bad-frames" in err
+    assert "1 bad test frame(s) counted as failures" in err and "frame-000003.color.png" in err
+    result = json.loads((tmp_path / "b.json").read_text())
+    assert result["summary"]["frames"] == TINY.test_frames and result["skipped"] == []
+    bad = [r for r in result["frames"] if "error" in r]
+    assert [r["name"] for r in bad] == ["seq-02/frame-000003"]
+    assert "truncated PNG" in bad[0]["error"]
+    assert bad[0]["success"] is False and bad[0]["translation_error_cm"] is None  # inf in JSON
+    assert [r["index"] for r in result["frames"]] == list(range(TINY.test_frames))
+    others = [r["success"] for r in result["frames"] if "error" not in r]
+    assert result["summary"]["failures"] == 1 + others.count(False)
+    # --skip-bad-frames leaves it out of the statistics instead.
     assert main(args + ["--skip-bad-frames"]) == 0
     result = json.loads((tmp_path / "b.json").read_text())
     assert [s["name"] for s in result["skipped"]] == ["seq-02/frame-000003"]
     assert result["summary"]["frames"] == TINY.test_frames - 1
-    assert "skipped 1 bad test frames" in capsys.readouterr().err
+    assert "1 bad test frame(s) left out" in capsys.readouterr().err
 
     (scene / "TestSplit.txt").write_text("")
     assert main(args) != 0

@@ -2,10 +2,13 @@
 same seed (across the stage boundary); a NaN stops training with a clear message and leaves
 the last good checkpoint restorable."""
 
+import json
+
 import jax
 import numpy as np
 import pytest
 
+from sgl_jax import config as config_lib
 from sgl_jax import train
 from sgl_jax.config import BundleConfig, Config, DataConfig, ModelConfig, TrainConfig
 from sgl_jax.data import open_scene, synthetic
@@ -89,3 +92,60 @@ def test_nan_stops_with_step_and_stage_and_keeps_last_good_checkpoint(scene, tmp
     state, step = train.restore_checkpoint(manager, target)
     assert step == 1 and int(state.step) == 1
     assert all(np.all(np.isfinite(x)) for x in _leaves(state))
+
+
+def _stages(stage1: int, stage2: int) -> TrainConfig:
+    return TrainConfig(stage1_steps=stage1, stage2_steps=stage2)
+
+
+@pytest.mark.parametrize(
+    "done, requested, step, expected, says",
+    [
+        # The issue's case: 55 + 5 finished at 60, resumed with --steps 80 (73 + 7): stage 1
+        # stays 55 steps and stage 2 takes the rest.
+        ((55, 5), (73, 7), 60, (55, 25), "stage 2 runs to step 80 (25 steps in all)"),
+        # At the stage boundary stage 1 is finished: the next stage is extended.
+        ((55, 5), (73, 7), 55, (55, 25), "finished at step 55, kept"),
+        # Inside stage 1 nothing is finished: the requested split holds ...
+        ((55, 5), (73, 7), 30, (73, 7), "stage 1 runs to step 73, then stage 2 for 7"),
+        # ... but stage 1 never ends before the step already reached.
+        ((55, 5), (22, 10), 30, (30, 2), "in stage 1 (was 55 steps)"),
+        ((55, 5), (55, 5), 60, (55, 5), "nothing left to train"),
+    ],
+)
+def test_resume_keeps_finished_stages_and_extends_the_current_one(
+    done, requested, step, expected, says
+):
+    plan, line = train.resume_stages(_stages(*done), _stages(*requested), step)
+    assert (plan.stage1_steps, plan.stage2_steps) == expected
+    assert line.startswith(f"resuming at step {step}") and says in line
+    assert "\n" not in line
+    # Never back to an earlier stage: a step at or past the old stage 1 stays in stage 2.
+    if step >= done[0]:
+        assert plan.stage1_steps == done[0] <= step
+
+
+def test_resume_past_the_requested_total_is_an_error():
+    with pytest.raises(ValueError, match="step 60, past the requested 50"):
+        train.resume_stages(_stages(55, 5), _stages(45, 5), 60)
+
+
+def test_resumed_run_with_more_steps_extends_stage_2(scene, tmp_path, capsys):
+    """3 + 2 steps, then resumed asking for 6 + 3: steps 6-9 are stage 2 (not stage 1 on the
+    stage-2 state), the saved config says 3 + 6, and one line said so."""
+    first = train.train(_config(), scene, tmp_path, progress=False)
+    assert int(first.state.step) == 5
+    capsys.readouterr()
+    more = _config(stage1_steps=6, stage2_steps=3)
+    resumed = train.train(more, scene, tmp_path, progress=False, resume=True)
+    out = capsys.readouterr().out
+    assert "resuming at step 5 after stage 1 (finished at step 3, kept)" in out
+    assert resumed.resumed_from == 5 and int(resumed.state.step) == 9
+    assert (resumed.config.train.stage1_steps, resumed.config.train.stage2_steps) == (3, 6)
+    saved = config_lib.load_json(Config, tmp_path / train.CONFIG_FILE)
+    assert (saved.train.stage1_steps, saved.train.stage2_steps) == (3, 6)
+    rows = [json.loads(line) for line in (tmp_path / train.METRICS_FILE).open()]
+    assert [(r["step"], r["stage"]) for r in rows][5:] == [(6, 2), (7, 2), (8, 2), (9, 2)]
+    # The stage-2 rate of the longer stage 2 decays over its 6 steps (not restarted).
+    rates = [r["learning_rate"] for r in rows[5:]]
+    assert rates == sorted(rates, reverse=True) and rates[-1] < rates[0]

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import sys
 import traceback
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -49,7 +50,10 @@ def run(
     ``BAD_INPUT`` + ``bad_input`` and :class:`BadInput` exit 2, ``failures`` (e.g. a diverged
     training) exit 1 with their message, anything else exits 1 naming its type.
     """
-    runtime.configure_xla_for_cpu()  # before JAX starts its backend (console scripts too)
+    with warnings.catch_warnings():
+        # Called in-process after JAX started (tests, notebooks), the caller's flags stand.
+        warnings.simplefilter("ignore")
+        runtime.configure_xla_for_cpu()  # before JAX starts its backend (console scripts too)
     try:
         return body()
     except KeyboardInterrupt:
