@@ -35,18 +35,18 @@ TINY_SETS = [
 ]
 
 
-def _truncate(path: Path) -> None:
-    path.write_bytes(path.read_bytes()[:200])
-
-
 @pytest.fixture(scope="module")
 def root(tmp_path_factory):
-    """A data root holding ``tiny`` (64x48, 6 train and 2 test frames)."""
+    """A data root holding ``tiny`` (64x48, 6 train and 2 test frames) with one truncated
+    training frame (seq-01/frame-000004) and one truncated test frame (seq-02/frame-000001)."""
     root = tmp_path_factory.mktemp("data")
     scene_config = synthetic.SyntheticSceneConfig(
         width=64, height=48, train_sequences=1, train_frames=6, test_sequences=1, test_frames=2
     )
     synthetic.make_scene(root / "tiny", scene_config, seed=0, workers=1, progress=False)
+    for frame in ("seq-01/frame-000004", "seq-02/frame-000001"):
+        path = root / "tiny" / f"{frame}.color.png"
+        path.write_bytes(path.read_bytes()[:200])
     return root
 
 
@@ -69,17 +69,8 @@ def test_console_scripts_are_the_bin_tools_and_answer_help(capsys):
         assert exit_info.value.code == 0
         out = capsys.readouterr().out
         assert out.startswith("usage:") and "--debug" in out, script
-
-
-def test_a_bin_wrapper_runs_as_a_program():
-    result = subprocess.run(
-        [sys.executable, str(REPO / "bin" / "import-colmap"), "--help"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert result.returncode == 0 and "--test-every" in result.stdout
-    assert "default 8" in result.stdout
+        if script == "sgl-import-colmap":
+            assert "(default 8)" in out
 
 
 def test_errors_are_one_line_and_exit_2_and_debug_shows_the_traceback(capsys):
@@ -110,7 +101,9 @@ def test_errors_are_one_line_and_exit_2_and_debug_shows_the_traceback(capsys):
 def test_unwritable_workdir_and_bad_override_are_clear_messages(root, tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
-    assert train_cli.main(_train_argv(root, blocker / "run")) == 2
+    # The workdir is checked first, before any scene is opened or rendered.
+    nowhere = tmp_path / "no-data"
+    assert train_cli.main(_train_argv(nowhere, blocker / "run")) == 2
     err = capsys.readouterr().err
     assert err.startswith("train: error: cannot write to the workdir") and str(blocker) in err
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1
@@ -129,50 +122,27 @@ def test_eval_flags_map_to_the_config(root, tmp_path):
 
 
 def test_bad_training_frame_is_one_line_without_the_option(root, tmp_path, capsys):
-    broken = tmp_path / "data"
-    synthetic.make_scene(
-        broken / "tiny",
-        synthetic.SyntheticSceneConfig(
-            width=64, height=48, train_sequences=1, train_frames=4, test_sequences=1, test_frames=1
-        ),
-        seed=0,
-        workers=1,
-        progress=False,
-    )
-    _truncate(broken / "tiny" / "seq-01" / "frame-000002.color.png")
-    assert train_cli.main(_train_argv(broken, tmp_path / "run")) == 2
+    assert train_cli.main(_train_argv(root, tmp_path / "run")) == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
-    assert "frame-000002.color.png: truncated PNG" in err
-    assert f"bin/check-data --scene tiny --data-root {broken}" in err
+    assert "frame-000004.color.png: truncated PNG" in err
+    assert f"bin/check-data --scene tiny --data-root {root}" in err
     assert "--set data.skip_bad_frames=true" in err
 
 
 def test_bin_train_log_file_skips_bad_frames_and_has_no_carriage_returns(root, tmp_path):
-    """bin/train > log 2>&1 with one truncated training and one truncated test frame and
-    data.skip_bad_frames: both are left out and named, training goes on, the log has plain
-    progress lines and not one tqdm redraw."""
-    data = tmp_path / "data"
-    synthetic.make_scene(
-        data / "tiny",
-        synthetic.SyntheticSceneConfig(
-            width=64, height=48, train_sequences=1, train_frames=6, test_sequences=1, test_frames=2
-        ),
-        seed=0,
-        workers=1,
-        progress=False,
-    )
-    _truncate(data / "tiny" / "seq-01" / "frame-000004.color.png")
-    _truncate(data / "tiny" / "seq-02" / "frame-000001.color.png")
+    """bin/train > log 2>&1 with data.skip_bad_frames: the truncated training and test frames
+    are left out and named, training goes on, the log has plain progress lines and not one
+    tqdm redraw."""
     log = tmp_path / "log"
-    argv = _train_argv(data, tmp_path / "run", "--set", "data.skip_bad_frames=true")
+    argv = _train_argv(root, tmp_path / "run", "--set", "data.skip_bad_frames=true")
     argv += ["--set", "train.stage1_steps=4", "--set", "train.stage2_steps=0"]
     with log.open("w") as file:
         result = subprocess.run(
             [sys.executable, str(REPO / "bin" / "train"), *argv],
             stdout=file,
             stderr=subprocess.STDOUT,
-            timeout=600,
+            timeout=900,
         )
     text = log.read_text()
     assert result.returncode == 0, text

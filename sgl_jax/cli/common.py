@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 import traceback
 import warnings
 from collections.abc import Callable
@@ -81,14 +82,21 @@ def _print(prog: str, text: str, debug: bool) -> None:
 
 
 def writable_dir(path: str | Path, what: str) -> Path:
-    """``path`` created if needed and checked writable; else :class:`BadInput` naming it."""
+    """``path`` if it is, or can be created as, a writable folder; else :class:`BadInput`.
+
+    Nothing is created: a file is opened and removed in ``path`` or in its nearest existing
+    parent, so a run that then fails on other input leaves no empty workdir behind.
+    """
     path = Path(path)
+    existing = path
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        probe = path / ".sgl_write_test"
-        probe.write_text("")
-        probe.unlink()
+        if not existing.is_dir():
+            raise NotADirectoryError(20, "Not a directory", str(existing))
+        with tempfile.TemporaryFile(dir=existing):
+            pass
     except OSError as error:
         reason = error.strerror or type(error).__name__
-        raise BadInput(f"cannot write to the {what} {path}: {reason}") from None
+        raise BadInput(f"cannot write to the {what} {path}: {reason} ({existing})") from None
     return path

@@ -203,7 +203,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 def _train(args: argparse.Namespace) -> int:
     sharding_lib.maybe_initialize_distributed()
     preset = args.preset or ("cpu" if jax.default_backend() == "cpu" else "paper")
-    workdir = Path(args.workdir or Path("runs") / Path(args.scene).name)
+    workdir = common.writable_dir(args.workdir or Path("runs") / Path(args.scene).name, "workdir")
     scene = apply_pose_override(prepare_scene(args.scene, args.data_root), *args.poses)
     config = run_config(
         dataset_of(args.scene, scene),
@@ -213,7 +213,6 @@ def _train(args: argparse.Namespace) -> int:
         resume=args.resume,
         overrides=tuple(args.overrides),
     )
-    common.writable_dir(workdir, "workdir")
     started = time.perf_counter()
     try:
         check_bad_frames(scene, config)
