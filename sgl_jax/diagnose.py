@@ -175,7 +175,9 @@ def kept_point_curve(
     pooled_cm: list[list[np.ndarray]] = [[] for _ in alphas]
     kept, total = np.zeros(len(alphas)), 0
     patch = params.config.patch_size
-    for index in tqdm(range(0, len(frames), every), desc="kept points", disable=not progress):
+    for index in progress_bar(
+        range(0, len(frames), every), desc="kept points", disable=not progress
+    ):
         frame = frames[index]
         height = frame.image.shape[0] // patch * patch
         width = frame.image.shape[1] // patch * patch
