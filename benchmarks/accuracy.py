@@ -68,25 +68,27 @@ def _last_train_row(workdir: Path, stage: int) -> dict:
 def run(args: argparse.Namespace) -> dict:
     from sgl_jax import diagnose, evaluate
     from sgl_jax import train as train_lib
+    from sgl_jax.cli import train as train_cli
 
     workdir = Path(args.workdir or Path("runs") / "acc" / args.name)
     if workdir.exists() and not (args.reuse or args.no_train):
         raise SystemExit(f"{workdir} exists; pick another --name or pass --reuse")
-    scene = train_lib.prepare_scene(args.scene, args.data_root, progress=False)
+    scene = train_cli.prepare_scene(args.scene, args.data_root, progress=False)
     overrides = list(args.overrides)
     if args.eval_every:
         overrides += [
             f"train.eval_every={args.eval_every}",
             f"train.eval_frames={args.eval_frames}",
         ]
-    config = train_lib.run_config(
-        train_lib.dataset_of(args.scene, scene),
+    config = train_cli.run_config(
+        train_cli.dataset_of(args.scene, scene),
         workdir,
         preset=args.preset,
         steps=args.steps,
         resume=False,
         overrides=tuple(overrides),
     )
+    train_cli.check_bad_frames(scene, config)
     if args.no_train:  # measure a finished run again (e.g. with other test-time settings)
         params, config = evaluate.load_run(workdir, overrides)
         train_s, rates = None, {}
