@@ -6,7 +6,6 @@ import sys
 from pathlib import Path
 
 import pytest
-import setuptools
 
 from sgl_jax import config as cfg
 
@@ -20,7 +19,10 @@ def _listed_packages() -> set[str]:
 
 
 def test_pyproject_lists_every_package_folder():
-    found = set(setuptools.find_packages(str(REPO), include=["sgl_jax*"]))
+    found = {
+        ".".join(init.parent.relative_to(REPO).parts)
+        for init in (REPO / "sgl_jax").rglob("__init__.py")
+    }
     assert _listed_packages() == found | {cfg.PRESET_PACKAGE}
     # The mapped folder is configs/ and holds one module per preset family.
     for module in cfg.PRESET_MODULES.values():
