@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from sgl_jax.config import DataConfig
+from sgl_jax.progress import progress_bar
 
 LOG = logging.getLogger("sgl_jax.data")
 
@@ -160,8 +161,6 @@ def drop_bad_frames(frames: FrameList, config: DataConfig, progress: bool = True
         except DataError as error:
             return error
         return None
-
-    from sgl_jax.progress import progress_bar
 
     with ThreadPoolExecutor(max_workers=max(1, config.loader_threads)) as pool:
         found = list(
