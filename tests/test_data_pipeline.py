@@ -113,3 +113,33 @@ def test_cached_frames_load_each_frame_once_within_the_budget():
     assert len(cached) == 4 and cached.names == frames.names and cached.image_size == (24, 16)
     with pytest.raises(IndexError):
         cached[4]
+
+
+def test_drop_bad_frames_leaves_out_exactly_the_unloadable_ones(frames, caplog):
+    import dataclasses
+
+    from sgl_jax.data import drop_bad_frames
+
+    bad = {2, 5}
+
+    def load(index: int) -> Frame:
+        if index in bad:
+            raise DataError(f"/data/{frames.names[index]}.color.png", "truncated PNG")
+        return frames[index]
+
+    Ks = np.stack([frames.K(i) for i in range(len(frames))])
+    broken = FrameList(
+        frames.names, frames.cam_to_world, Ks, load, frames.image_size, frames.has_depth
+    )
+    assert drop_bad_frames(broken, CONFIG) is broken  # without the option nothing is read
+    skip = dataclasses.replace(CONFIG, skip_bad_frames=True)
+    kept = drop_bad_frames(broken, skip, progress=False)
+    good = [i for i in range(len(frames)) if i not in bad]
+    assert kept.names == [frames.names[i] for i in good]
+    np.testing.assert_array_equal(kept.cam_to_world, frames.cam_to_world[good])
+    for position, index in enumerate(good):
+        np.testing.assert_array_equal(kept.K(position), frames.K(index))
+        np.testing.assert_array_equal(kept[position].image, frames[index].image)
+    logged = caplog.text
+    assert all(frames.names[i] in logged for i in bad)
+    assert f"left out 2 bad frame(s) of {len(frames)}" in logged
