@@ -1,11 +1,21 @@
 """Batch pipeline: the contract's keys/shapes, (seed, step) purity, resume, bad frames."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from test_data_fixtures import write_seven_scenes
 
 from sgl_jax.config import DataConfig
-from sgl_jax.data import BatchIterator, DataError, batch_indices, make_batch, open_scene, pipeline
+from sgl_jax.data import (
+    BatchIterator,
+    DataError,
+    batch_indices,
+    drop_bad_frames,
+    make_batch,
+    open_scene,
+    pipeline,
+)
 from sgl_jax.data.records import Frame, FrameList
 
 CONFIG = DataConfig(image_height=24, image_width=32, prefetch=2, loader_threads=2)
@@ -116,10 +126,6 @@ def test_cached_frames_load_each_frame_once_within_the_budget():
 
 
 def test_drop_bad_frames_leaves_out_exactly_the_unloadable_ones(frames, caplog):
-    import dataclasses
-
-    from sgl_jax.data import drop_bad_frames
-
     bad = {2, 5}
 
     def load(index: int) -> Frame:
