@@ -264,3 +264,140 @@ def plot_alpha_sweep(
     failed = int(np.sum(~(ok_r & ok_t)))
     ax.set_title(title + (f" ({failed} alphas with >= half failed)" if failed else ""))
     return _save(fig, path)
+
+
+def plot_localized(
+    train_cam_to_world: np.ndarray,
+    cam_to_world: Sequence[np.ndarray],
+    path: str | Path,
+    title: str = "",
+) -> Path:
+    """Localized camera centres (blue, with their viewing direction) over the training cameras
+    (grey): ``bin/localize --figure``. ``train_cam_to_world [N, 4, 4]``, ``cam_to_world``
+    ``M`` successful ``[4, 4]`` poses. Left: top view, right: side view, as plot_trajectory."""
+    train = np.asarray(train_cam_to_world, dtype=np.float64).reshape(-1, 4, 4)
+    found = np.asarray(cam_to_world, dtype=np.float64).reshape(-1, 4, 4)
+    h1, h2, up = _view_axes(train)
+    # Arrows a tenth of the training extent long: visible, never longer than the path.
+    reach = 0.1 * max(float(np.ptp(train[:, :3, 3], axis=0).max()), 0.05)
+    fig = _figure(figsize=(11, 4.8))
+    for i, (name, a, b, ylabel) in enumerate(
+        (("top view", h1, h2, "horizontal 2 (m)"), ("side view", h1, up, "up (m)"))
+    ):
+        ax = fig.add_subplot(1, 2, i + 1)
+        tc = train[:, :3, 3]
+        ax.plot(tc @ a, tc @ b, ".", color="0.6", ms=3, label=f"training cameras ({len(train)})")
+        if len(found):
+            c, z = found[:, :3, 3], found[:, :3, 2]
+            ax.quiver(
+                c @ a,
+                c @ b,
+                reach * (z @ a),
+                reach * (z @ b),
+                color=PRED_COLOR,
+                angles="xy",
+                scale_units="xy",
+                scale=1,
+                width=0.004,
+            )
+            ax.plot(c @ a, c @ b, "o", color=PRED_COLOR, ms=4, label=f"localized ({len(found)})")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(name)
+        ax.set_xlabel("horizontal 1 (m)")
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)
+
+
+def dark_mosaic(image: np.ndarray, kept: np.ndarray, factor: float = 0.25) -> np.ndarray:
+    """``image [H, W, 3]`` uint8 with every patch whose ``kept [h, w]`` flag is False darkened
+    to ``factor`` of its brightness (the paper's "dark mosaics" of low-confidence patches);
+    patches are ``H // h`` pixels square."""
+    image = np.asarray(image)
+    kept = np.asarray(kept, dtype=bool)
+    patch = image.shape[0] // kept.shape[0]
+    if kept.shape != (image.shape[0] // patch, image.shape[1] // patch):
+        raise ValueError(f"kept {kept.shape} does not tile image {image.shape[:2]}")
+    scale = np.where(np.kron(kept, np.ones((patch, patch), bool)), 1.0, factor)
+    out = image.astype(np.float32)
+    out[: scale.shape[0], : scale.shape[1]] *= scale[..., None]
+    return out.round().astype(np.uint8)
+
+
+def plot_bundle(
+    images: Sequence[np.ndarray],
+    names: Sequence[str],
+    kept: Sequence[np.ndarray],
+    matches: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+    path: str | Path,
+    title: str = "",
+) -> Path:
+    """The paper's "influences from the confidence filter and BA trainer" figure for one bundle.
+
+    ``images``: the query and its k retrieved images ``[H, W, 3]`` uint8 (same size);
+    ``kept``: their ``[h, w]`` bool patches above the confidence threshold; ``matches``: per
+    neighbour j, ``(kept_q [m, 2], kept_j [m, 2], cut_q [e, 2], cut_j [e, 2])`` pixel pairs
+    of the matches kept by the confidence filter (drawn at SGL's keypoints, green) and
+    eliminated by it (at the SIFT pixels, red). Top row: the bundle; one row per neighbour:
+    query vs neighbour with the dark mosaics.
+    """
+    k = len(images) - 1
+    if not (len(names) == len(kept) == k + 1 and len(matches) == k) or k < 1:
+        raise ValueError("need a query and k >= 1 neighbours with names, kept patches, matches")
+    height, width = images[0].shape[:2]
+    fig = _figure(figsize=(3.2 * (k + 1), 2.6 * (k + 1) * height / width + 1.4 * k))
+    grid = fig.add_gridspec(1 + k, k + 1, height_ratios=[1] + [1.6] * k)
+    for j, (image, name) in enumerate(zip(images, names, strict=True)):
+        ax = fig.add_subplot(grid[0, j])
+        ax.imshow(image)
+        ax.set_title(("query: " if j == 0 else f"DB {j}: ") + name, fontsize=8)
+        ax.set_axis_off()
+    for j, (kq, kj, cq, cj) in enumerate(matches, start=1):
+        ax = fig.add_subplot(grid[j, :])
+        pair = np.concatenate([dark_mosaic(images[0], kept[0]), dark_mosaic(images[j], kept[j])], 1)
+        ax.imshow(pair)
+        shift = np.array([width, 0.0])
+        # Pixel centres are at +0.5; imshow puts pixel i's centre at i, hence the shift.
+        for a, b, color in ((cq, cj, "red"), (kq, kj, KEPT_COLOR)):
+            a, b = np.asarray(a).reshape(-1, 2) - 0.5, np.asarray(b).reshape(-1, 2) - 0.5 + shift
+            for p, q in zip(a, b, strict=True):
+                ax.plot([p[0], q[0]], [p[1], q[1]], "-", color=color, lw=0.7, alpha=0.8)
+        ax.set_title(
+            f"query vs DB {j}: {len(kq)} matches kept (green), {len(cq)} eliminated by the "
+            f"confidence filter (red); dark: patches below the threshold",
+            fontsize=9,
+        )
+        ax.set_axis_off()
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)
+
+
+def plot_mosaic_progress(
+    image: np.ndarray,
+    kept_per_step: Sequence[np.ndarray],
+    steps: Sequence[int],
+    path: str | Path,
+    title: str = "",
+) -> Path:
+    """The kept-patch mosaic of one ``image [H, W, 3]`` at each checkpoint ``steps [S]``
+    (``kept_per_step``: ``[h, w]`` bool each): how the confidence filter changed in training."""
+    if len(kept_per_step) != len(steps) or not len(steps):
+        raise ValueError("need one kept-patch mask per step, at least one step")
+    cols = min(4, len(steps))
+    rows = -(-len(steps) // cols)
+    height, width = np.asarray(image).shape[:2]
+    fig = _figure(figsize=(3.4 * cols, 3.4 * rows * height / width + 0.6))
+    for i, (kept, step) in enumerate(zip(kept_per_step, steps, strict=True)):
+        ax = fig.add_subplot(rows, cols, i + 1)
+        ax.imshow(dark_mosaic(image, kept))
+        ax.set_title(
+            f"step {step}: {int(np.sum(kept))} of {np.size(kept)} patches kept", fontsize=9
+        )
+        ax.set_axis_off()
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)
