@@ -129,7 +129,8 @@ def summarize(
     return summary
 
 
-def _cell(t_cm: float | None, r_deg: float | None) -> str:
+def format_cell(t_cm: float | None, r_deg: float | None) -> str:
+    """A table cell "translation cm, rotation deg" ("-" for a failure or no number)."""
     if t_cm is None or r_deg is None or not (math.isfinite(t_cm) and math.isfinite(r_deg)):
         return "-"  # the paper's Table 1 marks a method's failure on a subset with a dash
     return f"{t_cm:.1f}, {r_deg:.2f}"
@@ -161,7 +162,10 @@ def format_table(
         name = PAPER_NAMES[key] if key else result["scene"]
         paper = PAPER_SGL.get(key, (None, None))
         row = [name, _number(result.get("alpha"), ".2f")]
-        row += [_cell(s["median_translation_cm"], s["median_rotation_deg"]), _cell(*paper)]
+        row += [
+            format_cell(s["median_translation_cm"], s["median_rotation_deg"]),
+            format_cell(*paper),
+        ]
         row += [_number(s.get(threshold_key(cm, deg)), ".1f") for cm, deg in thresholds]
         row += [str(s["failures"]), str(s["frames"]), _number(s["frames_per_second"], ".1f")]
         lines.append("| " + " | ".join(row) + " |")

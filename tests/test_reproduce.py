@@ -1,0 +1,101 @@
+"""bin/reproduce end to end on the tiny scene: two cells trained and evaluated, the tables
+and cells.json, a failed cell that does not stop the others, resume, --dry-run."""
+
+import json
+from pathlib import Path
+
+import pytest
+from test_metrics import PAPER_SOURCE, _latex_rows
+from test_train import tiny  # noqa: F401 - the tiny scene and config of the training tests
+
+from sgl_jax import metrics, reproduce, train
+from sgl_jax.cli import reproduce as reproduce_cli
+
+# The tiny config of the training tests as --set flags (the cells' own settings come after).
+TINY_KEYS = (
+    "model.width",
+    "data.image_height",
+    "data.image_width",
+    "data.augment",
+    "bundle.max_tracks",
+    "bundle.min_matches",
+    "train.batch_size",
+    "train.bundle_size",
+    "train.warmup_steps",
+)
+
+
+def test_ablation_numbers_match_the_paper_source():
+    files = sorted(PAPER_SOURCE.glob("*.txt")) if PAPER_SOURCE.is_dir() else []
+    if not files:
+        pytest.skip(f"paper source not found at {PAPER_SOURCE}")
+    rows = _latex_rows(files[0].read_text(), r"\label{table:ablation}")
+    names = {v: k for k, v in metrics.PAPER_NAMES.items()}
+    assert {names[display] for display in rows} == set(reproduce.PAPER_ABLATION)
+    for display, numbers in rows.items():
+        assert reproduce.PAPER_ABLATION[names[display]] == tuple(numbers), display
+    assert [label for label, _ in reproduce.COLUMNS.values()][:2] == [
+        "SGL (S.=4)",
+        "SGL (S.=4, w/o BA)",
+    ]
+
+
+def test_two_cells_end_to_end_with_a_failure_resume_and_dry_run(
+    tiny,  # noqa: F811 - the fixture imported above
+    tmp_path,
+    capsys,
+    monkeypatch,
+):
+    _, config, root = tiny
+    sets = [f"{key}={_value(config, key)}" for key in TINY_KEYS]
+    sets += ["train.stage1_steps=2", "train.stage2_steps=0", "eval.batch_size=2"]
+    out = tmp_path / "reproduce"
+    argv = ["--table", "ablation", "--scenes", "tiny,nowhere", "--cells", "s4_noba,s2"]
+    argv += ["--data-root", str(root), "--workdir", str(out), "--preset", "cpu", "--quiet"]
+    argv += [arg for item in sets for arg in ("--set", item)]
+
+    assert reproduce_cli.main(argv + ["--dry-run"]) == 0
+    commands = capsys.readouterr().out.splitlines()
+    assert len(commands) == 4 and not out.exists()  # a dry run writes nothing
+    assert commands[1].startswith(f"bin/train --scene tiny --workdir {out}/s2/tiny --preset cpu")
+    assert commands[1].endswith("--set model.spatial_block=conv --set model.spatial_layers=2")
+
+    assert reproduce_cli.main(argv) == 1  # the missing scene's cells failed, tiny's are done
+    cells = json.loads((out / "cells.json").read_text())["cells"]
+    assert [(c["scene"], c["column"], c["status"]) for c in cells] == [
+        ("tiny", "s4_noba", "done"),
+        ("tiny", "s2", "done"),
+        ("nowhere", "s4_noba", "failed"),
+        ("nowhere", "s2", "failed"),
+    ]
+    for cell in cells[:2]:
+        evaluated = json.loads((Path(cell["workdir"]) / "eval_test.json").read_text())
+        assert cell["summary"]["frames"] == evaluated["summary"]["frames"] == 4
+        assert cell["failures"] == evaluated["summary"]["failures"]
+        assert cell["wall_s"] > 0 and cell["command"] == commands[cells.index(cell)]
+    assert cells[0]["config"]["train"]["stage2_steps"] == 0
+    assert cells[1]["config"]["model"]["spatial_layers"] == 2
+    assert "nowhere" in cells[2]["error"]
+    tables = (out / "tables.md").read_text()
+    ours = metrics.format_cell(
+        cells[1]["summary"]["median_translation_cm"], cells[1]["summary"]["median_rotation_deg"]
+    )
+    assert "| tiny | - | " in tables and f"| - | {ours} |" in tables
+    assert "| nowhere | - | failed | - | failed |" in tables
+
+    # A rerun skips the finished cells (no training at all) and retries the failed ones.
+    def no_training(*args, **kwargs):
+        raise AssertionError("a finished cell was trained again")
+
+    monkeypatch.setattr(train, "train", no_training)
+    assert reproduce_cli.main(argv) == 1
+    assert capsys.readouterr().out.count("done earlier, skipped") == 2
+    # Bad input: one line, status 2.
+    assert reproduce_cli.main(argv + ["--set", "model.nope=1"]) == 2
+    assert reproduce_cli.main([*argv[:4], "--cells", "s9"]) == 2
+    assert "has no cells ['s9']" in capsys.readouterr().err
+
+
+def _value(config, key):
+    section, field = key.split(".")
+    return str(getattr(getattr(config, section), field)).lower()

@@ -1,0 +1,80 @@
+"""bin/show-bundles: the bundle's matches split by the confidence filter (checked patch by
+patch), and both PNGs written and not blank."""
+
+import dataclasses
+
+import cv2
+import jax
+import numpy as np
+import pytest
+from test_train import tiny  # noqa: F401 - the tiny scene and config of the training tests
+
+import sgl_jax
+from sgl_jax import bundles, model, show_bundles, train
+from sgl_jax.cli import show_bundles as show_bundles_cli
+from sgl_jax.config import SelectionConfig
+
+
+@pytest.fixture(scope="module")
+def workdir(tiny, tmp_path_factory):  # noqa: F811 - fixture argument
+    """Checkpoints at steps 2 and 4 (two different inits) in a workdir named after the scene."""
+    scene, config, _ = tiny
+    run = tmp_path_factory.mktemp("runs") / "tiny"
+    manager = train.checkpoint_manager(run, config.train)
+    centre = np.mean(scene.split("train").cam_to_world[:, :3, 3], axis=0)
+    for step, seed in ((2, 1), (4, 2)):
+        params = model.init_params(jax.random.PRNGKey(seed), config.model, centre)
+        state = train.create_train_state(params, config.train).replace(step=step)
+        train.save_checkpoint(manager, state, config)
+    manager.close()
+    return run
+
+
+def _patch(pixels):
+    col, row = np.floor(np.asarray(pixels)).astype(int).T // 8
+    return row, col
+
+
+@pytest.mark.parametrize("alpha", [0.0, 0.8])
+def test_matches_split_by_the_confidence_filter(tiny, workdir, alpha):  # noqa: F811
+    scene, config, _ = tiny
+    config = dataclasses.replace(config, selection=SelectionConfig(alpha=alpha))
+    frames = scene.split("train")
+    table = bundles.build_bundle_table(
+        frames, workdir / "bundles", config.bundle, config.train.bundle_size
+    )
+    params = sgl_jax.load(workdir)
+    view = show_bundles.bundle_view(params, config, frames, table, 0)
+    assert view.indices[0] == 0 and len(view.indices) == 1 + config.train.bundle_size
+    assert view.images.shape == (len(view.indices), 48, 64, 3)
+    total = 0
+    for j, (kq, kj, cq, cj) in enumerate(view.matches, start=1):
+        total += len(kq) + len(cq)
+        for pixels, slot in ((kq, 0), (kj, j)):
+            assert np.all(view.kept[slot][_patch(pixels)])  # kept matches: both patches kept
+        if len(cq):
+            both = view.kept[0][_patch(cq)] & view.kept[j][_patch(cj)]
+            assert not np.any(both)  # eliminated: at least one end below the threshold
+    assert total > 0
+    if alpha == 0.0:  # the threshold is the minimum: every patch and every match survives
+        assert view.kept.all() and all(len(cq) == 0 for _, _, cq, _ in view.matches)
+    else:
+        assert not view.kept.all()
+
+
+def test_bin_show_bundles_writes_readable_pngs(tiny, workdir, tmp_path, capsys):  # noqa: F811
+    pytest.importorskip("matplotlib")
+    _, _, root = tiny
+    out = tmp_path / "figures"
+    argv = [str(workdir), "--frame", "3", "--out", str(out), "--data-root", str(root), "--quiet"]
+    assert show_bundles_cli.main(argv) == 0
+    written = sorted(p.name for p in out.iterdir())
+    assert written == ["bundle_00003.png", "mosaic_progress_00003.png"]
+    for name in written:
+        image = cv2.imread(str(out / name))
+        assert image is not None and image.shape[0] > 200 and image.shape[1] > 300
+        assert image.std() > 20.0 and len(np.unique(image.reshape(-1, 3), axis=0)) > 500
+    assert "wrote" in capsys.readouterr().out
+    argv = [str(workdir), "--frame", "99", "--data-root", str(root)]
+    assert show_bundles_cli.main(argv) == 2
+    assert "training split has frames 0..7" in capsys.readouterr().err
