@@ -5,6 +5,7 @@ import dataclasses
 
 import cv2
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from test_train import tiny  # noqa: F401 - the tiny scene and config of the training tests
@@ -24,7 +25,9 @@ def workdir(tiny, tmp_path_factory):  # noqa: F811 - fixture argument
     centre = np.mean(scene.split("train").cam_to_world[:, :3, 3], axis=0)
     for step, seed in ((2, 1), (4, 2)):
         params = model.init_params(jax.random.PRNGKey(seed), config.model, centre)
-        state = train.create_train_state(params, config.train).replace(step=step)
+        state = train.create_train_state(params, config.train).replace(
+            step=jnp.asarray(step, jnp.int32)
+        )
         train.save_checkpoint(manager, state, config)
     manager.close()
     return run
