@@ -78,10 +78,10 @@ def test_bin_export_writes_defaults_from_the_scene(params, frames, data_root, tm
     checkpoint.save_params(workdir, params)
     save_json(Config(model=params.config), workdir / "config.json")
     out = tmp_path / "out"
-    argv = [str(workdir), str(out), "--platforms", "cpu", "--data-root", str(data_root)]
-    assert export_cli.main(argv) == 0
+    # The default platforms: one artifact lowered for CPU and CUDA (lowering needs no GPU).
+    assert export_cli.main([str(workdir), str(out), "--data-root", str(data_root)]) == 0
     meta = json.loads((out / export.META_FILE).read_text())
-    assert meta["platforms"] == ["cpu"] and meta["config"]["model"]["width"] == 0.125
+    assert meta["platforms"] == ["cpu", "cuda"] and meta["config"]["model"]["width"] == 0.125
     np.testing.assert_allclose(meta["intrinsics"]["K"], frames.K(0))
     loaded = export.load(out)
     assert loaded.cameras.shape == (2, 4, 4)  # the tiny scene's training frames
