@@ -40,54 +40,70 @@ def test_ablation_numbers_match_the_paper_source():
     ]
 
 
-def test_two_cells_end_to_end_with_a_failure_resume_and_dry_run(
+def test_dry_run_prints_every_cell_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "reproduce"
+    argv = ["--table", "ablation", "--scenes", "chess,KingsCollege", "--workdir", str(out)]
+    assert (
+        reproduce_cli.main([*argv, "--preset", "paper", "--set", "train.seed=3", "--dry-run"]) == 0
+    )
+    commands = capsys.readouterr().out.splitlines()
+    assert len(commands) == 10 and not out.exists()
+    assert commands[0].startswith(
+        f"bin/train --scene chess --workdir {out}/s4/chess --preset paper"
+    )
+    # The user's --set first, then the column's own settings (a column keeps its meaning).
+    assert commands[1].endswith(
+        "--set train.seed=3 --set model.spatial_block=conv --set model.spatial_layers=4 "
+        "--set train.stage2_steps=0"
+    )
+    assert commands[4].endswith("--set train.seed=3 --set model.spatial_block=transformer")
+    assert commands[5].startswith(f"bin/train --scene KingsCollege --workdir {out}/s4/KingsCollege")
+
+
+def test_two_cells_end_to_end_with_a_failure_resume(
     tiny,  # noqa: F811 - the fixture imported above
     tmp_path,
     capsys,
     monkeypatch,
 ):
     _, config, root = tiny
+    # Two scenes with one config: the second cell reuses the first one's compiled steps.
+    (root / "copy").symlink_to(root / "tiny", target_is_directory=True)
     sets = [f"{key}={_value(config, key)}" for key in TINY_KEYS]
     sets += ["train.stage1_steps=2", "train.stage2_steps=0", "eval.batch_size=2"]
     out = tmp_path / "reproduce"
-    argv = ["--table", "ablation", "--scenes", "tiny,nowhere", "--cells", "s4_noba,s2"]
-    argv += ["--data-root", str(root), "--workdir", str(out), "--preset", "cpu", "--quiet"]
+    argv = ["--table", "sota", "--scenes", "tiny,copy,nowhere", "--workdir", str(out)]
+    argv += ["--data-root", str(root), "--preset", "cpu", "--quiet"]
     argv += [arg for item in sets for arg in ("--set", item)]
 
-    assert reproduce_cli.main(argv + ["--dry-run"]) == 0
-    commands = capsys.readouterr().out.splitlines()
-    assert len(commands) == 4 and not out.exists()  # a dry run writes nothing
-    assert commands[1].startswith(f"bin/train --scene tiny --workdir {out}/s2/tiny --preset cpu")
-    assert commands[1].endswith("--set model.spatial_block=conv --set model.spatial_layers=2")
-
-    assert reproduce_cli.main(argv) == 1  # the missing scene's cells failed, tiny's are done
+    assert reproduce_cli.main(argv) == 1  # the missing scene's cell failed, the others are done
     cells = json.loads((out / "cells.json").read_text())["cells"]
     assert [(c["scene"], c["column"], c["status"]) for c in cells] == [
-        ("tiny", "s4_noba", "done"),
-        ("tiny", "s2", "done"),
-        ("nowhere", "s4_noba", "failed"),
-        ("nowhere", "s2", "failed"),
+        ("tiny", "s4", "done"),
+        ("copy", "s4", "done"),
+        ("nowhere", "s4", "failed"),
     ]
     for cell in cells[:2]:
         evaluated = json.loads((Path(cell["workdir"]) / "eval_test.json").read_text())
         assert cell["summary"]["frames"] == evaluated["summary"]["frames"] == 4
         assert cell["failures"] == evaluated["summary"]["failures"]
-        assert cell["wall_s"] > 0 and cell["command"] == commands[cells.index(cell)]
-    assert cells[0]["config"]["train"]["stage2_steps"] == 0
-    assert cells[1]["config"]["model"]["spatial_layers"] == 2
+        assert cell["wall_s"] > 0 and cell["command"].startswith("bin/train --scene ")
+        assert cell["config"]["model"]["spatial_layers"] == 4
+        assert cell["config"]["train"]["stage1_steps"] == 2
     assert "nowhere" in cells[2]["error"]
     tables = (out / "tables.md").read_text()
-    ours = metrics.format_cell(
-        cells[1]["summary"]["median_translation_cm"], cells[1]["summary"]["median_rotation_deg"]
-    )
-    assert "| tiny | - | " in tables and f"| - | {ours} |" in tables
-    assert "| nowhere | - | failed | - | failed |" in tables
+    for row, cell in (("tiny", cells[0]), ("copy", cells[1])):
+        s = cell["summary"]
+        ours = metrics.format_cell(s["median_translation_cm"], s["median_rotation_deg"])
+        assert f"| {row} | - | {ours} |" in tables
+    assert "| nowhere | - | failed |" in tables and "Failed cells:" in tables
 
-    # A rerun skips the finished cells (no training at all) and retries the failed ones.
+    # A rerun skips the finished cells (no training at all) and retries the failed one.
     def no_training(*args, **kwargs):
         raise AssertionError("a finished cell was trained again")
 
     monkeypatch.setattr(train, "train", no_training)
+    capsys.readouterr()
     assert reproduce_cli.main(argv) == 1
     assert capsys.readouterr().out.count("done earlier, skipped") == 2
     # Bad input: one line, status 2.
