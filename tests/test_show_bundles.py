@@ -18,7 +18,8 @@ from sgl_jax.config import SelectionConfig
 
 @pytest.fixture(scope="module")
 def workdir(tiny, tmp_path_factory):  # noqa: F811 - fixture argument
-    """Checkpoints at steps 2 and 4 (two different inits) in a workdir named after the scene."""
+    """Checkpoints at steps 2 and 4 (two different inits) in a workdir named after the scene,
+    its bundle table, and the training frame with the most retrieved neighbours."""
     scene, config, _ = tiny
     run = tmp_path_factory.mktemp("runs") / "tiny"
     manager = train.checkpoint_manager(run, config.train)
@@ -30,7 +31,10 @@ def workdir(tiny, tmp_path_factory):  # noqa: F811 - fixture argument
         )
         train.save_checkpoint(manager, state, config)
     manager.close()
-    return run
+    table = bundles.build_bundle_table(
+        scene.split("train"), run / "bundles", config.bundle, config.train.bundle_size
+    )
+    return run, table, int(np.argmax((table.neighbours >= 0).sum(axis=1)))
 
 
 def _patch(pixels):
@@ -43,12 +47,9 @@ def test_matches_split_by_the_confidence_filter(tiny, workdir, alpha):  # noqa: 
     scene, config, _ = tiny
     config = dataclasses.replace(config, selection=SelectionConfig(alpha=alpha))
     frames = scene.split("train")
-    table = bundles.build_bundle_table(
-        frames, workdir / "bundles", config.bundle, config.train.bundle_size
-    )
-    params = sgl_jax.load(workdir)
-    view = show_bundles.bundle_view(params, config, frames, table, 0)
-    assert view.indices[0] == 0 and len(view.indices) == 1 + config.train.bundle_size
+    run, table, frame = workdir
+    view = show_bundles.bundle_view(sgl_jax.load(run), config, frames, table, frame)
+    assert view.indices[0] == frame and len(view.indices) == 1 + config.train.bundle_size
     assert view.images.shape == (len(view.indices), 48, 64, 3)
     total = 0
     for j, (kq, kj, cq, cj) in enumerate(view.matches, start=1):
@@ -68,16 +69,17 @@ def test_matches_split_by_the_confidence_filter(tiny, workdir, alpha):  # noqa: 
 def test_bin_show_bundles_writes_readable_pngs(tiny, workdir, tmp_path, capsys):  # noqa: F811
     pytest.importorskip("matplotlib")
     _, _, root = tiny
+    run, _, frame = workdir
     out = tmp_path / "figures"
-    argv = [str(workdir), "--frame", "3", "--out", str(out), "--data-root", str(root), "--quiet"]
+    argv = [str(run), "--frame", str(frame), "--out", str(out), "--data-root", str(root), "--quiet"]
     assert show_bundles_cli.main(argv) == 0
     written = sorted(p.name for p in out.iterdir())
-    assert written == ["bundle_00003.png", "mosaic_progress_00003.png"]
+    assert written == [f"bundle_{frame:05d}.png", f"mosaic_progress_{frame:05d}.png"]
     for name in written:
         image = cv2.imread(str(out / name))
         assert image is not None and image.shape[0] > 200 and image.shape[1] > 300
         assert image.std() > 20.0 and len(np.unique(image.reshape(-1, 3), axis=0)) > 500
     assert "wrote" in capsys.readouterr().out
-    argv = [str(workdir), "--frame", "99", "--data-root", str(root)]
+    argv = [str(run), "--frame", "99", "--data-root", str(root)]
     assert show_bundles_cli.main(argv) == 2
     assert "training split has frames 0..7" in capsys.readouterr().err
