@@ -64,7 +64,7 @@ class Item(NamedTuple):
     error: str = ""
 
 
-class Model(NamedTuple):
+class TrainedScene(NamedTuple):
     """What localizing needs of a trained scene (:func:`open_model`)."""
 
     network: Network
@@ -82,7 +82,7 @@ def scale_intrinsics(K: np.ndarray, image_hw: Sequence[int], image_size: tuple[i
 
 def open_model(
     path: str | Path, scene: str | None = None, data_root: str | Path | None = None
-) -> Model:
+) -> TrainedScene:
     """A training workdir (newest params, jitted ``model.apply``; K and cameras from its scene,
     :func:`sgl_jax.runs.open_run_scene`) or an export directory (:func:`sgl_jax.export.load`).
 
@@ -97,22 +97,26 @@ def open_model(
             raise ValueError(str(error)) from error
         default = loaded.default_K if loaded.intrinsics else None
         note = "" if loaded.intrinsics else f"{path} has no intrinsics defaults"
-        return Model(loaded.forward, loaded.config, default, loaded.cameras, note)
+        return TrainedScene(loaded.forward, loaded.config, default, loaded.cameras, note)
     from sgl_jax import evaluate, model, runs
 
     try:
         params, config = evaluate.load_run(path)
     except evaluate.EvaluationError as error:
         raise ValueError(str(error)) from error
-    network = jax.jit(functools.partial(model.apply, params))
+    forward = jax.jit(model.apply)  # params as an argument, not baked in as constants
+
+    def network(images: np.ndarray) -> tuple[jax.Array, jax.Array]:
+        return forward(params, images)
+
     try:
         frames = runs.open_run_scene(path, config, scene, data_root).split("train")
     except (FileNotFoundError, KeyError, ValueError) as error:
-        return Model(network, config, None, None, str(error))
+        return TrainedScene(network, config, None, None, str(error))
     width, height = frames.image_size
     K0 = frames.K(0)
     default = functools.partial(scale_intrinsics, K0, (height, width))
-    return Model(network, config, default, frames.cam_to_world, "")
+    return TrainedScene(network, config, default, frames.cam_to_world, "")
 
 
 def failure(name: str, error: str, num_inliers: int = 0, kept: int = 0) -> LocalizeResult:
