@@ -14,18 +14,44 @@ import sgl_jax
 from sgl_jax import bundles, model, show_bundles, train
 from sgl_jax.cli import show_bundles as show_bundles_cli
 from sgl_jax.config import SelectionConfig
+from sgl_jax.data import open_scene, synthetic
 
 
 @pytest.fixture(scope="module")
-def workdir(tiny, tmp_path_factory):  # noqa: F811 - fixture argument
+def covisible(tiny, tmp_path_factory):  # noqa: F811 - fixture argument
+    """``tiny``'s config on a 64x48 scene with 40 training frames: the 8 frames of ``tiny``
+    span the whole trajectory (45 deg apart), so no pair has SIFT matches; 40 give 10-24."""
+    _, config, _ = tiny
+    root = tmp_path_factory.mktemp("covisible")
+    scene_config = synthetic.SyntheticSceneConfig(
+        width=64, height=48, train_sequences=1, train_frames=40, test_sequences=1, test_frames=2
+    )
+    synthetic.make_scene(f"{root}/tiny", scene_config, seed=0, progress=False)
+    return open_scene(f"{root}/tiny"), config, root
+
+
+def _unsaturated(params):
+    """Random-init params whose confidences spread around 0.5 instead of clipping at 1: the
+    He-initialised last refinement conv (the only 1x1 conv with 64 outputs) is shrunk, else
+    every patch's c_uv is the clip value and every alpha keeps every patch."""
+
+    def shrink(leaf):
+        conf_kernel = leaf.ndim == 4 and leaf.shape[:2] == (1, 1) and leaf.shape[-1] == 64
+        return leaf * 0.05 if conf_kernel else leaf
+
+    return params.replace(variables=jax.tree_util.tree_map(shrink, params.variables))
+
+
+@pytest.fixture(scope="module")
+def workdir(covisible, tmp_path_factory):
     """Checkpoints at steps 2 and 4 (two different inits) in a workdir named after the scene,
     its bundle table, and the training frame with the most retrieved neighbours."""
-    scene, config, _ = tiny
+    scene, config, _ = covisible
     run = tmp_path_factory.mktemp("runs") / "tiny"
     manager = train.checkpoint_manager(run, config.train)
     centre = np.mean(scene.split("train").cam_to_world[:, :3, 3], axis=0)
     for step, seed in ((2, 1), (4, 2)):
-        params = model.init_params(jax.random.PRNGKey(seed), config.model, centre)
+        params = _unsaturated(model.init_params(jax.random.PRNGKey(seed), config.model, centre))
         state = train.create_train_state(params, config.train).replace(
             step=jnp.asarray(step, jnp.int32)
         )
@@ -43,8 +69,8 @@ def _patch(pixels):
 
 
 @pytest.mark.parametrize("alpha", [0.0, 0.8])
-def test_matches_split_by_the_confidence_filter(tiny, workdir, alpha):  # noqa: F811
-    scene, config, _ = tiny
+def test_matches_split_by_the_confidence_filter(covisible, workdir, alpha):
+    scene, config, _ = covisible
     config = dataclasses.replace(config, selection=SelectionConfig(alpha=alpha))
     frames = scene.split("train")
     run, table, frame = workdir
@@ -66,9 +92,9 @@ def test_matches_split_by_the_confidence_filter(tiny, workdir, alpha):  # noqa: 
         assert not view.kept.all()
 
 
-def test_bin_show_bundles_writes_readable_pngs(tiny, workdir, tmp_path, capsys):  # noqa: F811
+def test_bin_show_bundles_writes_readable_pngs(covisible, workdir, tmp_path, capsys):
     pytest.importorskip("matplotlib")
-    _, _, root = tiny
+    _, _, root = covisible
     run, _, frame = workdir
     out = tmp_path / "figures"
     argv = [str(run), "--frame", str(frame), "--out", str(out), "--data-root", str(root), "--quiet"]
@@ -82,4 +108,4 @@ def test_bin_show_bundles_writes_readable_pngs(tiny, workdir, tmp_path, capsys):
     assert "wrote" in capsys.readouterr().out
     argv = [str(run), "--frame", "99", "--data-root", str(root)]
     assert show_bundles_cli.main(argv) == 2
-    assert "training split has frames 0..7" in capsys.readouterr().err
+    assert "training split has frames 0..39" in capsys.readouterr().err
