@@ -186,6 +186,21 @@ class EvalConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class BaselineConfig:
+    """The classical side-by-side (``bin/eval --baseline sift``, :mod:`sgl_jax.baseline`).
+
+    SIFT detection and pairwise matching use the ``bundle`` section's settings.
+    """
+
+    train_every: int = 5  # every Nth training frame goes into the SIFT map
+    matching: str = "retrieval"  # "retrieval": top-k frames by appearance; "all": every frame
+    retrieval_k: int = 5  # map frames a test frame is matched to ("retrieval")
+    thumbnail_width: int = 32  # global descriptor: grey thumbnail this wide, normalised
+    sparse_radius_px: float = 2.0  # without depth: a keypoint takes an SfM point this close
+    pnp: PnPConfig = PnPConfig()
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     """Everything a run needs; one preset per dataset in ``configs/``."""
 
@@ -198,6 +213,7 @@ class Config:
     train: TrainConfig = TrainConfig()
     bundle: BundleConfig = BundleConfig()
     eval: EvalConfig = EvalConfig()
+    baseline: BaselineConfig = BaselineConfig()
 
 
 def _parse_value(text: str, current: Any) -> Any:

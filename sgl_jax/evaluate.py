@@ -263,7 +263,17 @@ def _run(
             )
             for (row, a), (result, pnp_ms) in zip(jobs, solved, strict=True):
                 kept = int(mask[a, row].sum())
-                records[a].append(_record(batch, row, result, kept, network_ms, pnp_ms))
+                records[a].append(
+                    frame_record(
+                        batch.names[row],
+                        batch.indices[row],
+                        batch.gt[row],
+                        result,
+                        kept,
+                        network_ms,
+                        pnp_ms,
+                    )
+                )
             bar.update(batch.count)
     finally:
         bar.close()
@@ -317,38 +327,53 @@ def _timed_pnp(points3d, points2d, mask, K, config) -> tuple[pnp.PnPResult, floa
     return result, 1000.0 * (time.perf_counter() - start)
 
 
-def _record(batch: _Batch, row: int, result: Any, kept: int, network_ms: float, pnp_ms: float):
+def frame_record(
+    name: str,
+    index: int,
+    gt_cam_to_world: np.ndarray,
+    result: Any,
+    kept: int,
+    network_ms: float,
+    pnp_ms: float,
+) -> dict:
+    """The per-frame dict of one localized frame (see the module docstring).
+
+    ``result`` is a :class:`sgl_jax.pnp.PnPResult`; ``gt_cam_to_world`` [4, 4]; a failed or
+    non-finite pose gets infinite errors.
+    """
     success = bool(result.success)
     cam_to_world = np.asarray(result.cam_to_world, dtype=np.float64)
+    gt = np.asarray(gt_cam_to_world, dtype=np.float64)
     if success:
-        translation_cm, rotation_deg = metrics.pose_errors(batch.gt[row], cam_to_world)
+        translation_cm, rotation_deg = metrics.pose_errors(gt, cam_to_world)
         success = math.isfinite(translation_cm) and math.isfinite(rotation_deg)
     if not success:
         translation_cm = rotation_deg = math.inf
     return {
-        "name": batch.names[row],
-        "index": batch.indices[row],
+        "name": name,
+        "index": int(index),
         "success": success,
         "translation_error_cm": translation_cm,
         "rotation_error_deg": rotation_deg,
         "inliers": int(result.num_inliers),
-        "kept": kept,
-        "network_ms": network_ms,
-        "pnp_ms": pnp_ms,
+        "kept": int(kept),
+        "network_ms": float(network_ms),
+        "pnp_ms": float(pnp_ms),
         "cam_to_world": cam_to_world.tolist(),
-        "gt_cam_to_world": batch.gt[row].tolist(),
+        "gt_cam_to_world": gt.tolist(),
     }
 
 
-def _result(
+def scene_result(
     name: str,
-    alpha: float,
+    alpha: float | None,
     records: list[dict],
     skipped: list[dict],
     elapsed: float,
     config: Config,
     batch_size: int,
 ) -> dict:
+    """An :func:`evaluate_scene`-style dict of per-frame records (``alpha`` None: no alpha)."""
     summary = metrics.summarize(
         [r["translation_error_cm"] for r in records],
         [r["rotation_error_deg"] for r in records],
@@ -358,7 +383,7 @@ def _result(
     )
     return {
         "scene": name,
-        "alpha": float(alpha),
+        "alpha": None if alpha is None else float(alpha),
         "batch_size": batch_size,
         "summary": summary,
         "frames": records,
@@ -394,7 +419,7 @@ def evaluate_scene(
         params, scene_or_frames, [alpha], config, batch_size, skip_bad_frames, progress
     )
     scene = _scene_name(scene_or_frames, name)
-    return _result(scene, alpha, records[0], skipped, elapsed, config, batch_size)
+    return scene_result(scene, alpha, records[0], skipped, elapsed, config, batch_size)
 
 
 def sweep_alpha(
@@ -426,7 +451,7 @@ def sweep_alpha(
         "scene": scene,
         "alphas": alphas,
         "results": [
-            _result(scene, a, per_frame, skipped, elapsed, config, batch_size)
+            scene_result(scene, a, per_frame, skipped, elapsed, config, batch_size)
             for a, per_frame in zip(alphas, records, strict=True)
         ],
     }
@@ -600,7 +625,7 @@ def open_test_frames(
 def write_figures(
     result: dict,
     frames: Sequence,
-    params: SGLParams,
+    params: SGLParams | None,
     config: Config,
     directory: str | Path,
 ) -> list[Path]:
@@ -608,7 +633,8 @@ def write_figures(
 
     ``result`` is an :func:`evaluate_scene` output; the saliency maps re-run the network and
     selection on evenly spaced evaluated frames (at the result's alpha) for their confidence
-    maps, which the evaluation does not keep.
+    maps, which the evaluation does not keep. Without ``params`` (a result of the classical
+    baseline, which has no confidence) only the trajectory and the error curves are drawn.
     """
     from sgl_jax import figures  # matplotlib is optional; only figures need it
 
@@ -616,23 +642,28 @@ def write_figures(
     scene, per_frame = result["scene"], result["frames"]
     if not per_frame:
         return []
-    tag = f"{scene} (alpha {result['alpha']:.2f})"
+    method = result.get("method")
+    tag = f"{scene} ({method})" if method else f"{scene} (alpha {result['alpha']:.2f})"
+    stem = _file_stem(scene) + (f"_{method}" if method else "")
     paths = [
         figures.plot_trajectory(
             np.array([r["gt_cam_to_world"] for r in per_frame]),
             np.array([r["cam_to_world"] for r in per_frame]),
             np.array([r["success"] for r in per_frame]),
-            directory / f"{_file_stem(scene)}_trajectory.png",
+            directory / f"{stem}_trajectory.png",
             title=f"{tag}: ground truth (green) vs predicted (blue) camera centres",
             segments=[r["name"].rsplit("/", 1)[0] for r in per_frame],  # one line per sequence
+            label=f"{method} baseline" if method else "SGL (ours)",
         ),
         figures.plot_error_curves(
             np.array([r["translation_error_cm"] for r in per_frame]),
             np.array([r["rotation_error_deg"] for r in per_frame]),
-            directory / f"{_file_stem(scene)}_errors.png",
+            directory / f"{stem}_errors.png",
             title=f"{tag}: per-frame errors",
         ),
     ]
+    if params is None:
+        return paths
     loaded = [r for r in per_frame if "error" not in r]  # unloadable frames have no image
     count = min(config.eval.saliency_frames, len(loaded))
     picked = [loaded[i] for i in np.linspace(0, len(loaded) - 1, count).round().astype(int)]

@@ -3,9 +3,10 @@
 Owns the paper's evaluation figures: localization trajectories (ground truth vs predicted
 camera centres, top and side view), the confidence saliency map (kept keypoints in green over
 the up-sampled confidence map), error histograms with cumulative curves, and the alpha sweep
-(median errors against the confidence ratio alpha). Every function takes NumPy arrays, writes
-one PNG and returns its path; none touches pyplot's global state (``Figure`` + Agg canvas), so
-they are safe in threads and in tests.
+(median errors against the confidence ratio alpha); and a training run's curves (losses,
+errors, learning rate, test error against step and wall time: :func:`plot_run`). Every
+function takes NumPy arrays, writes one PNG and returns its path; none touches pyplot's global
+state (``Figure`` + Agg canvas), so they are safe in threads and in tests.
 """
 
 from __future__ import annotations
@@ -71,12 +72,14 @@ def plot_trajectory(
     path: str | Path,
     title: str = "",
     segments: Sequence[str] | None = None,
+    label: str = "SGL (ours)",
 ) -> Path:
     """Ground-truth vs predicted camera centres (the paper's "Localization Trajectories").
 
     gt_cam_to_world, pred_cam_to_world: [N, 4, 4]; success: [N] bool (failed frames are not
     drawn; their count is in the legend); segments: [N] labels (e.g. the sequence), the ground
-    truth line breaks where the label changes. Left: top view, right: side view. The view is
+    truth line breaks where the label changes; label names the predictions in the legend.
+    Left: top view, right: side view. The view is
     fitted to the ground truth, so wild predictions do not squash it; their count is printed.
     """
     gt = np.asarray(gt_cam_to_world, dtype=np.float64)
@@ -108,7 +111,7 @@ def plot_trajectory(
         for j, run in enumerate(runs):
             label = "ground truth" if j == 0 else None
             ax.plot(gx[run], gy[run], ".-", color=GT_COLOR, lw=1.5, ms=3, label=label)
-        ax.plot(pred_c @ a, pred_c @ b, ".", color=PRED_COLOR, ms=4, label="SGL (ours)")
+        ax.plot(pred_c @ a, pred_c @ b, ".", color=PRED_COLOR, ms=4, label=label)
         # A square window around the ground truth keeps metres equal on both axes.
         half = 0.65 * max(np.ptp(gx), np.ptp(gy), 0.2)
         mx, my = (gx.min() + gx.max()) / 2, (gy.min() + gy.max()) / 2
@@ -400,4 +403,120 @@ def plot_mosaic_progress(
         ax.set_axis_off()
     if title:
         fig.suptitle(title)
+    return _save(fig, path)
+
+
+# Loss terms of both stages, drawn when a run logged them (stage 1: losses.stage1_loss,
+# stage 2: L_all and its parts).
+RUN_LOSS_TERMS = (
+    "loss",
+    "coord_loss",
+    "repro_loss",
+    "conf_loss",
+    "l_all",
+    "l_angle",
+    "l_trans",
+    "l_ba",
+)
+
+
+def _plot_columns(
+    ax, x: np.ndarray, columns: dict, keys: Sequence[str], **style: Any
+) -> np.ndarray:
+    """Lines of ``columns[key]`` against ``x`` (NaN gaps skipped); returns the values drawn."""
+    drawn = [np.zeros(0)]
+    for key in keys:
+        y = np.asarray(columns.get(key, ()), dtype=np.float64)
+        ok = np.isfinite(y) & np.isfinite(x) if y.shape == x.shape else np.zeros(0, bool)
+        # An all-zero term (e.g. repro_loss where every frame has depth) says nothing and
+        # would keep its panel off the log scale.
+        if ok.any() and np.any(y[ok] != 0):
+            ax.plot(x[ok], y[ok], label=key, **style)
+            drawn.append(y[ok])
+    return np.concatenate(drawn)
+
+
+def plot_run(
+    train: dict[str, np.ndarray],
+    evals: dict[str, np.ndarray],
+    path: str | Path,
+    title: str = "",
+) -> Path:
+    """A training run's curves against step (left) and wall time (right), one PNG.
+
+    ``train`` / ``evals``: columns of the training / evaluation rows of ``metrics.jsonl``,
+    each ``[N]`` / ``[E]`` float (NaN where a row lacks the value), with ``step`` and
+    ``wall_s`` always present. Rows: loss terms (log scale), coordinate error
+    (``coord_err_cm_median``), keypoint pixel gap, learning rate, test median cm / deg and
+    test % within 5 cm / 5 deg and 2 cm / 2 deg (where evaluation rows exist). The first
+    stage-2 step is marked by a dashed line.
+    """
+    for name, columns in (("train", train), ("evals", evals)):
+        for key in ("step", "wall_s"):
+            if key not in columns:
+                raise ValueError(f"{name} columns need {key!r}, got {sorted(columns)}")
+    steps = np.asarray(train["step"], dtype=np.float64)
+    has_eval = len(np.asarray(evals["step"])) > 0
+    stage = np.asarray(train.get("stage", np.ones_like(steps)), dtype=np.float64)
+    second = np.flatnonzero(stage >= 2)
+    panels = (
+        ("loss terms", RUN_LOSS_TERMS, "log"),
+        ("coordinate error (cm, median)", ("coord_err_cm_median",), "log"),
+        ("keypoint pixel gap (px, median)", ("keypoint_gap_px_median", "keypoint_px_median"), None),
+        ("learning rate", ("learning_rate",), "log"),
+    )
+    fig = _figure(figsize=(12, 15))
+    axes = fig.subplots(len(panels) + 2, 2, squeeze=False)
+    for col, (x_key, x_label) in enumerate((("step", "step"), ("wall_s", "wall time (min)"))):
+        scale = 1.0 if x_key == "step" else 1.0 / 60.0
+        x = np.asarray(train[x_key], dtype=np.float64) * scale
+        ex = np.asarray(evals[x_key], dtype=np.float64) * scale
+        boundary = x[second[0]] if len(second) else None
+        for row, (name, keys, yscale) in enumerate(panels):
+            ax = axes[row, col]
+            drawn = _plot_columns(ax, x, train, keys, lw=1.0)
+            if len(drawn):
+                # Losses and errors fall by decades; a log axis needs every value positive.
+                if yscale and drawn.min() > 0:
+                    ax.set_yscale(yscale)
+                ax.legend(fontsize=7, loc="best")
+            else:
+                ax.text(0.5, 0.5, "not logged", ha="center", va="center", transform=ax.transAxes)
+            ax.set_title(name, fontsize=9)
+        ax = axes[len(panels), col]
+        right = ax.twinx()
+        if has_eval:
+            _plot_columns(ax, ex, evals, ("test_median_cm",), marker="o", color=PRED_COLOR)
+            _plot_columns(right, ex, evals, ("test_median_deg",), marker="s", color="tab:red")
+            ax.set_ylabel("median cm", color=PRED_COLOR)
+            right.set_ylabel("median deg", color="tab:red")
+            handles = ax.get_legend_handles_labels()[0] + right.get_legend_handles_labels()[0]
+            ax.legend(handles=handles, fontsize=7, loc="best")
+        ax.set_title("test error (median)", fontsize=9)
+        ax2 = axes[len(panels) + 1, col]
+        if has_eval:
+            _plot_columns(
+                ax2, ex, evals, ("test_within_5cm_5deg", "test_within_2cm_2deg"), marker="o"
+            )
+            ax2.set_ylim(-2, 102)
+            ax2.legend(fontsize=7, loc="best")
+        ax2.set_title("test frames within (%)", fontsize=9)
+        for ax in (axes[len(panels), col], ax2):
+            if not has_eval:
+                ax.text(
+                    0.5,
+                    0.5,
+                    "no evaluation rows (bin/train --eval-every N)",
+                    ha="center",
+                    va="center",
+                    transform=ax.transAxes,
+                )
+        for row in range(len(panels) + 2):
+            axes[row, col].grid(alpha=0.3)
+            if boundary is not None:
+                axes[row, col].axvline(boundary, color="grey", ls="--", lw=0.8)
+        axes[-1, col].set_xlabel(x_label)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
     return _save(fig, path)

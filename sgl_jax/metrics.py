@@ -149,7 +149,8 @@ def format_table(
     Each result is an ``evaluate_scene`` output (``scene`` and ``summary``). Cells hold
     "median translation cm, median rotation deg"; the paper's SGL numbers are a reference
     column ("-" when the paper has no such scene), followed by the accuracy percentages,
-    failures, frames and frames/s. An alpha sweep gives one row per alpha.
+    failures, frames and frames/s. An alpha sweep gives one row per alpha; a result with a
+    ``method`` (the classical baseline) names it after the scene and has no alpha.
     """
     thresholds = tuple(thresholds)
     header = ["Scene", "alpha", "ours (cm, °)", "SGL paper (cm, °)"]
@@ -160,6 +161,8 @@ def format_table(
         s = result["summary"]
         key = paper_key(result["scene"])
         name = PAPER_NAMES[key] if key else result["scene"]
+        if result.get("method"):  # a classical baseline's row (sgl_jax.baseline)
+            name = f"{name} ({result['method']})"
         paper = PAPER_SGL.get(key, (None, None))
         row = [name, _number(result.get("alpha"), ".2f")]
         row += [

@@ -6,13 +6,17 @@
              [--diagnose [train|test]] [--diagnose-every N] [--debug]
     bin/eval --scene chess --workdir runs/chess --scene fire --workdir runs/fire  (table rows)
     bin/eval --merge runs/chess/eval/chess.json runs/fire/eval/fire.json          (table only)
+    bin/eval --scene chess --baseline sift [--set baseline.train_every=5]  (classical pipeline)
+    bin/eval --scene chess --workdir runs/chess --baseline sift        (SGL and it side by side)
 
 Each --scene pairs with the --workdir at the same position. Per scene a JSON (per-frame
 results + "summary") is written to --json (one scene) or <workdir>/eval/<scene>.json; the
 Markdown table (paper Table 1 layout, paper's SGL numbers as a reference column) is printed
 and written to --table (default: beside the first JSON, table.md). A test frame that cannot be
-loaded is a failure of that frame (--skip-bad-frames: left out); both are named. Exit status 2
-on bad input.
+loaded is a failure of that frame (--skip-bad-frames: left out); both are named. --baseline
+sift adds the classical pipeline's row per scene (SIFT + depth or SfM points + PnP,
+sgl_jax.baseline); its JSON goes beside SGL's as <scene>_sift.json, or without --workdir to
+--json or runs/baseline/<scene>_sift.json. Exit status 2 on bad input.
 """
 
 from __future__ import annotations
@@ -20,7 +24,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from sgl_jax import diagnose, evaluate, metrics
+from sgl_jax import baseline, diagnose, evaluate, metrics
+from sgl_jax import config as config_lib
 from sgl_jax.cli import common
 from sgl_jax.data.pgt import add_poses_argument
 
@@ -59,6 +64,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="also localize SPLIT (default test) with oracle pixels / true points",
     )
     parser.add_argument("--diagnose-every", type=int, default=1, metavar="N", help="every Nth")
+    parser.add_argument(
+        "--baseline",
+        choices=baseline.METHODS,
+        default=None,
+        help="also (or, without --workdir, only) run this classical pipeline per scene",
+    )
     add_poses_argument(parser)
     common.add_debug_flag(parser)
     args = parser.parse_args(argv)
@@ -66,7 +77,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         parser.error("--merge tabulates existing results; do not combine it with --scene")
     if not args.merge and not args.scene:
         parser.error("give --scene NAME --workdir DIR (or --merge JSON...)")
-    if len(args.scene) != len(args.workdir):
+    if args.baseline and args.merge:
+        parser.error("--baseline runs the classical pipeline; --merge only tabulates JSONs")
+    if args.baseline and not args.workdir:
+        sgl_only = [flag for flag in ("alpha", "alpha_sweep", "diagnose") if getattr(args, flag)]
+        if sgl_only:
+            parser.error(f"--{sgl_only[0].replace('_', '-')} needs an SGL run (--workdir)")
+    elif len(args.scene) != len(args.workdir):
         parser.error(f"{len(args.scene)} --scene but {len(args.workdir)} --workdir; pair them")
     if args.json and len(args.scene) > 1:
         parser.error("--json names one file; with several scenes each goes to <workdir>/eval/")
@@ -119,7 +136,34 @@ def evaluate_one(args, scene_name, workdir):
         evaluate.write_json(diagnosis, diagnosis_path)
         print(diagnose.format_diagnosis(scene_name, args.diagnose, diagnosis), end="")
         print(f"{scene_name}: wrote {diagnosis_path}")
-    return results, path
+    return results, path, config
+
+
+def baseline_one(args, scene_name, config, sgl_path):
+    """The classical pipeline's result on one scene, written beside SGL's JSON (or alone)."""
+    scene, _ = evaluate.open_test_frames(
+        scene_name, args.data_root, config, args.skip_bad_frames, args.poses
+    )
+    result = baseline.evaluate_baseline(
+        scene,
+        config,
+        method=args.baseline,
+        skip_bad_frames=args.skip_bad_frames,
+        name=scene_name,
+        progress=not args.quiet,
+    )
+    stem = Path(scene_name).name
+    if sgl_path is not None:
+        path = sgl_path.with_name(f"{sgl_path.stem}_{args.baseline}.json")
+    else:
+        path = Path(args.json or Path("runs") / "baseline" / f"{stem}_{args.baseline}.json")
+    evaluate.write_json(result, path)
+    print(f"{scene_name}: wrote {path} ({args.baseline} baseline)")
+    evaluate.print_bad_frames(result, scene_name)
+    if args.figures:
+        for figure in evaluate.write_figures(result, [], None, config, args.figures):
+            print(f"  {figure}")
+    return result, path
 
 
 def _evaluate(args: argparse.Namespace) -> int:
@@ -128,10 +172,20 @@ def _evaluate(args: argparse.Namespace) -> int:
         for path in args.merge:
             results += evaluate.load_results(path)
         paths = [Path(p) for p in args.merge]
-    for scene_name, workdir in zip(args.scene, args.workdir, strict=True):
-        scene_results, path = evaluate_one(args, scene_name, workdir)
-        results += scene_results
-        paths.append(path)
+    for position, scene_name in enumerate(args.scene):
+        sgl_path = None
+        if args.workdir:
+            workdir = args.workdir[position]
+            scene_results, sgl_path, config = evaluate_one(args, scene_name, workdir)
+            results += scene_results
+            paths.append(sgl_path)
+        else:  # --baseline without --workdir (parse_args checks)
+            preset = config_lib.load_preset(args.dataset or "7scenes", "paper")
+            config = config_lib.override(preset, args.set)
+        if args.baseline:
+            result, path = baseline_one(args, scene_name, config, sgl_path)
+            results.append(result)
+            paths.append(path)
     table = metrics.format_table(results)
     table_path = Path(args.table) if args.table else paths[0].parent / "table.md"
     table_path.parent.mkdir(parents=True, exist_ok=True)
