@@ -26,6 +26,10 @@ Public API (``bin/eval`` and the end of ``bin/train`` call these)::
         {"scene", "alphas": [float], "results": [evaluate_scene-style dict per alpha]}; the
         network runs once per frame, only selection and PnP repeat per alpha.
 
+    frame_record(name, index, gt_cam_to_world, pnp_result, kept, network_ms, pnp_ms) -> dict
+    scene_result(name, alpha | None, records, skipped, elapsed, config, batch_size) -> dict
+        the per-frame dict and the result dict above, for other localizers (sgl_jax.baseline)
+
     write_json(result: dict, path) / load_results(path) -> list[dict]   (JSON I/O; non-finite
         numbers are written as null and read back as inf)
 
