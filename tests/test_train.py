@@ -250,6 +250,8 @@ def test_bin_train_runs_both_stages_then_evaluates(tiny, tmp_path, capsys):
         "bundle.min_matches=8",
         "train.batch_size=2",
         "train.bundle_size=2",
+        "train.stage1_steps=10",  # a 10:1 stage ratio, so that both stages run
+        "train.stage2_steps=1",
         "train.warmup_steps=0",
         "train.stage2_warmup_steps=0",
         "train.checkpoint_every=2",
@@ -260,7 +262,7 @@ def test_bin_train_runs_both_stages_then_evaluates(tiny, tmp_path, capsys):
     ]
     argv = ["--scene", "tiny", "--data-root", str(root), "--workdir", str(workdir)]
     argv += [arg for item in tiny_sets for arg in ("--set", item)]
-    # --steps 6 keeps the 7-Scenes cpu preset's stage ratio (10:1): 5 + 1 steps.
+    # --steps 6 keeps the configured stage ratio (10:1): 5 + 1 steps.
     assert train_cli.main(argv + ["--steps", "6"]) == 0
     out = capsys.readouterr().out
     assert "training tiny (7scenes, preset cpu): 5 + 1 steps, batch 2" in out
