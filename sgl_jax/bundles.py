@@ -1,9 +1,11 @@
 """Bundles for the BA trainer: cached SIFT matches between co-visible training images and the
 fixed-shape match tables (tracks) that L_BA consumes.
 
-Owns: the per-scene match cache (:func:`build_bundle_table`: retrieval, OpenCV SIFT, mutual
-nearest neighbours with Lowe's ratio test, USAC_MAGSAC fundamental-matrix verification with a
-homography fallback for planar pairs, one ``.npz`` per scene and settings), the
+Owns: the per-scene match cache (:func:`build_bundle_table`: one threaded pass over the frames
+for retrieval geometry and OpenCV SIFT, exact mutual nearest neighbours with Lowe's ratio test
+as one matmul per pair, USAC_MAGSAC fundamental-matrix verification with a homography fallback
+for planar pairs, pairs matched by a thread pool, one ``.npz`` per scene and settings), the
+matches' error under ground-truth poses and depth (:func:`ground_truth_errors`), the
 paper's one-match-per-8x8-patch downsampling and track building (:func:`bundle_tracks`,
 :func:`bundle_batch`, host NumPy), and the train-time pixel-wise adjustment
 (:func:`filter_tracks`, jit/vmap-able). Which images form a bundle is
@@ -15,12 +17,13 @@ centres at integers, so SIFT keypoints get +0.5 when read.
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import hashlib
 import json
 import os
 import tempfile
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -32,12 +35,20 @@ import numpy as np
 from sgl_jax import geometry
 from sgl_jax.config import PAPER_PATCH_SIZE, BundleConfig
 from sgl_jax.progress import progress_bar
-from sgl_jax.retrieval import CoVisibilityRetrieval, Retrieval, frame_names, view_geometry
+from sgl_jax.retrieval import (
+    CoVisibilityRetrieval,
+    Retrieval,
+    frame_names,
+    frame_view,
+    stack_views,
+)
 
-CACHE_VERSION = 1
+# 2: SIFT on frames resized by sift_scale, descriptors stored as uint8.
+CACHE_VERSION = 2
 # Settings that change the cached matches (the rest of BundleConfig acts at batch time).
 MATCH_FIELDS = (
     "sift_features",
+    "sift_scale",
     "sift_contrast_threshold",
     "ratio",
     "fundamental_threshold_px",
@@ -47,9 +58,8 @@ MATCH_FIELDS = (
     "planar_inlier_ratio",
     "min_matches",
 )
-# Pairs are matched in (i, j) order, so a small LRU of SIFT features avoids re-detection.
-_FEATURE_CACHE_SIZE = 32
 _MIN_FUNDAMENTAL_POINTS = 8
+Features = tuple[np.ndarray, np.ndarray]  # pixels [F, 2] float32, descriptors [F, 128] uint8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,31 +109,70 @@ class BundleTable:
         return (pa, pb, self.ratio[rows]) if a < b else (pb, pa, self.ratio[rows])
 
 
-def sift_features(image: np.ndarray, config: BundleConfig) -> tuple[np.ndarray, np.ndarray]:
-    """SIFT keypoints of an image [H, W, 3] uint8 RGB or [H, W] uint8.
+def sift_features(image: np.ndarray, config: BundleConfig) -> Features:
+    """SIFT keypoints of an image [H, W, 3] uint8 RGB or [H, W] uint8, detected on the image
+    resized by ``config.sift_scale`` (area interpolation).
 
-    Returns pixels [F, 2] float32 (x, y; pixel centres at +0.5) and descriptors [F, 128] float32.
+    Returns pixels [F, 2] float32 (x, y in the given image; pixel centres at +0.5) and
+    descriptors [F, 128] uint8 (OpenCV rounds SIFT descriptors to 0..255 and stores them as
+    float32, so the cast is exact and quarters the memory a scene's features take).
     """
     image = np.asarray(image)
     if image.dtype != np.uint8 or image.ndim not in (2, 3):
         raise ValueError(
             f"image must be [H, W, 3] or [H, W] uint8, got {image.shape} {image.dtype}"
         )
+    if not 0.0 < config.sift_scale <= 1.0:
+        raise ValueError(f"sift_scale must be in (0, 1], got {config.sift_scale}")
     gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+    scale = config.sift_scale
+    if scale != 1.0:
+        size = (round(gray.shape[1] * scale), round(gray.shape[0] * scale))
+        gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
     sift = cv2.SIFT_create(
         nfeatures=config.sift_features, contrastThreshold=config.sift_contrast_threshold
     )
     keypoints, descriptors = sift.detectAndCompute(gray, None)
     if descriptors is None:
-        return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32)
+        return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.uint8)
     pixels = np.array([kp.pt for kp in keypoints], np.float32) + geometry.PIXEL_CENTER_OFFSET
-    return pixels.reshape(-1, 2), descriptors.astype(np.float32)
+    # Continuous pixel-centre coordinates scale with the image (cv2.resize keeps centres).
+    factors = np.array([image.shape[1] / gray.shape[1], image.shape[0] / gray.shape[0]])
+    pixels = (pixels.reshape(-1, 2) * factors).astype(np.float32)
+    return pixels, descriptors.astype(np.uint8)
+
+
+def mutual_nearest_neighbours(
+    desc_a: np.ndarray, desc_b: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact L2 nearest neighbours of descriptors [Fa, D] in [Fb, D] (Fb >= 2) kept where
+    mutual: indices qa [m] into a, tb [m] into b and Lowe ratio [m] float32 (best / second-best
+    distance of a's row).
+
+    Two float32 matmuls of augmented descriptors give ``a . b - |b|^2 / 2`` (and its
+    transpose), whose row maxima are the nearest neighbours; with integer descriptors (SIFT's
+    uint8) every value is exact, so the result equals brute force.
+    """
+    a = np.asarray(desc_a, np.float32)
+    b = np.asarray(desc_b, np.float32)
+    half_a, half_b = 0.5 * np.sum(a * a, 1), 0.5 * np.sum(b * b, 1)
+    ones_a, ones_b = np.ones((len(a), 1), np.float32), np.ones((len(b), 1), np.float32)
+    # forward[i, j] = a_i . b_j - |b_j|^2 / 2 = (|a_i|^2 - d_ij^2) / 2.
+    forward = np.c_[a, ones_a] @ np.c_[b, -half_b].T
+    backward = np.c_[b, ones_b] @ np.c_[a, -half_a].T
+    rows = np.arange(len(a))
+    best = np.argmax(forward, 1)
+    d1 = half_a - forward[rows, best]
+    forward[rows, best] = -np.inf
+    d2 = half_a - np.max(forward, 1)
+    # Exact for integer descriptors; the clip only guards float descriptors against rounding.
+    ratio = np.sqrt(np.maximum(d1, 0) / np.maximum(d2, 1e-12)).astype(np.float32)
+    mutual = np.argmax(backward, 1)[best] == rows
+    return rows[mutual], best[mutual], ratio[mutual]
 
 
 def match_features(
-    features_a: tuple[np.ndarray, np.ndarray],
-    features_b: tuple[np.ndarray, np.ndarray],
-    config: BundleConfig,
+    features_a: Features, features_b: Features, config: BundleConfig
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Verified matches of two :func:`sift_features` results.
 
@@ -135,15 +184,8 @@ def match_features(
     empty = (np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32), np.zeros(0, np.float32))
     if len(desc_a) < 2 or len(desc_b) < 2:
         return empty
-    matcher = cv2.BFMatcher(cv2.NORM_L2)
-    knn = [m for m in matcher.knnMatch(desc_a, desc_b, k=2) if len(m) == 2]
-    if not knn:
-        return empty
-    qa = np.array([m[0].queryIdx for m in knn])
-    tb = np.array([m[0].trainIdx for m in knn])
-    ratio = np.array([m[0].distance / max(m[1].distance, 1e-12) for m in knn], np.float32)
-    backward = np.array([m.trainIdx for m in matcher.match(desc_b, desc_a)])
-    keep = (ratio < config.ratio) & (backward[tb] == qa)
+    qa, tb, ratio = mutual_nearest_neighbours(desc_a, desc_b)
+    keep = ratio < config.ratio
     if keep.sum() < max(config.min_matches, _MIN_FUNDAMENTAL_POINTS):
         return empty
     return verify_matches(pixels_a[qa[keep]], pixels_b[tb[keep]], ratio[keep], config)
@@ -222,29 +264,53 @@ def neighbour_pairs(neighbours: np.ndarray) -> np.ndarray:
     return np.unique(pairs, axis=0).astype(np.int32).reshape(-1, 2)
 
 
+def _workers(config: BundleConfig) -> int:
+    return config.workers if config.workers > 0 else os.cpu_count() or 1
+
+
+def scan_frames(frames: Any, config: BundleConfig) -> tuple[Any, list[Features]]:
+    """Loads every frame once, on ``config.workers`` threads (OpenCV and NumPy release the
+    GIL; progress bar), for its retrieval geometry and SIFT features: ``(ViewGeometry, [N]
+    features)``. ``frames``: as :func:`sgl_jax.retrieval.view_geometry`."""
+    if len(frames) == 0:
+        raise ValueError("view_geometry: frames is empty")
+
+    def scan(i: int) -> tuple[Any, Features]:
+        frame = frames[i]
+        return frame_view(frame, config), sift_features(frame.image, config)
+
+    with ThreadPoolExecutor(_workers(config)) as pool:
+        scanned = list(
+            progress_bar(
+                pool.map(scan, range(len(frames))),
+                total=len(frames),
+                desc="bundles: frames and SIFT",
+                leave=False,
+            )
+        )
+    return stack_views([v for v, _ in scanned], config), [f for _, f in scanned]
+
+
 def compute_matches(
-    frames: Any, pairs: np.ndarray, config: BundleConfig
+    features: Sequence[Features], pairs: np.ndarray, config: BundleConfig
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Matches of every pair [P, 2] of frames (progress bar): offsets [P + 1] int64, then
-    pixels_a [M, 2], pixels_b [M, 2], ratio [M] as in :class:`BundleTable`."""
-    features: collections.OrderedDict[int, tuple[np.ndarray, np.ndarray]] = (
-        collections.OrderedDict()
-    )
-
-    def features_of(i: int) -> tuple[np.ndarray, np.ndarray]:
-        if i in features:
-            features.move_to_end(i)
-        else:
-            features[i] = sift_features(frames[i].image, config)
-            if len(features) > _FEATURE_CACHE_SIZE:
-                features.popitem(last=False)
-        return features[i]
-
-    counts, chunks = [0], []
-    for a, b in progress_bar(pairs.tolist(), desc="bundles: SIFT matches", leave=False):
-        chunks.append(match_features(features_of(a), features_of(b), config))
-        counts.append(len(chunks[-1][2]))
-    offsets = np.cumsum(counts).astype(np.int64)
+    """Matches of every pair [P, 2] of per-frame :func:`sift_features`, on ``config.workers``
+    threads (progress bar): offsets [P + 1] int64, then pixels_a [M, 2], pixels_b [M, 2],
+    ratio [M] as in :class:`BundleTable`. Each pair's result depends on that pair alone
+    (USAC seeds its own generator), so the thread count does not change it."""
+    with ThreadPoolExecutor(_workers(config)) as pool:
+        chunks = list(
+            progress_bar(
+                pool.map(
+                    lambda ab: match_features(features[ab[0]], features[ab[1]], config),
+                    pairs.tolist(),
+                ),
+                total=len(pairs),
+                desc="bundles: SIFT matches",
+                leave=False,
+            )
+        )
+    offsets = np.cumsum([0] + [len(chunk[2]) for chunk in chunks]).astype(np.int64)
 
     def stack(column: int, shape: tuple[int, ...]) -> np.ndarray:
         parts = [chunk[column] for chunk in chunks]
@@ -322,7 +388,7 @@ def build_bundle_table(
         table = _load_table(path, key, names)
         if table is not None:
             return table
-    views = view_geometry(frames, config)
+    views, features = scan_frames(frames, config)
     neighbours = np.asarray(retrieval(views, k), np.int32)
     if neighbours.shape != (len(names), k) or neighbours.max(initial=-1) >= len(names):
         raise ValueError(
@@ -332,7 +398,7 @@ def build_bundle_table(
     if np.any(neighbours == np.arange(len(names))[:, None]):
         raise ValueError(f"retrieval {retrieval!r} returned an image as its own neighbour")
     pairs = neighbour_pairs(neighbours)
-    offsets, pixels_a, pixels_b, ratio = compute_matches(frames, pairs, config)
+    offsets, pixels_a, pixels_b, ratio = compute_matches(features, pairs, config)
     table = BundleTable(
         names, neighbours, views.image_hw, pairs, offsets, pixels_a, pixels_b, ratio
     )

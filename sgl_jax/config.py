@@ -162,6 +162,7 @@ class BundleConfig:
     depth_tolerance: float = 0.2  # relative depth disagreement that marks a sample occluded
     fallback_depth_m: float = 2.0  # sample depth when no frame of the scene has any depth
     sift_features: int = 0  # cv2.SIFT_create nfeatures; 0 keeps all
+    sift_scale: float = 0.75  # SIFT on the frames resized by this (measured, docs/DESIGN.md)
     sift_contrast_threshold: float = 0.01  # OpenCV's 0.04 finds 1/4 the matches (design doc)
     ratio: float = 0.8  # Lowe ratio test: best distance < ratio * second best
     fundamental_threshold_px: float = 1.0  # USAC_MAGSAC epipolar inlier threshold
@@ -170,6 +171,7 @@ class BundleConfig:
     homography_threshold_px: float = 1.5  # USAC_MAGSAC homography inlier threshold
     planar_inlier_ratio: float = 0.8  # H inliers >= this x F inliers: keep H's (COLMAP)
     min_matches: int = 15  # a pair with fewer verified matches keeps none
+    workers: int = 0  # threads loading frames and matching pairs; 0: one per CPU core
     max_tracks: int = 1024  # T: rows of a bundle's fixed-shape match table
     snap_to_keypoints: bool = True  # paper's pixel-wise matches: observation at SGL's keypoint
 

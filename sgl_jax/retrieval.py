@@ -133,48 +133,80 @@ def frame_names(frames: Any) -> tuple[str, ...]:
     return tuple(str(name) for name in names)
 
 
-def view_geometry(frames: Any, config: BundleConfig) -> ViewGeometry:
-    """Loads every frame once (progress bar) and summarises its geometry for retrieval.
+@dataclasses.dataclass(frozen=True)
+class FrameView:
+    """One frame's share of :class:`ViewGeometry` (see there); ``median_depth`` 0 if unknown."""
 
-    ``frames``: a FrameList or any sequence of Frames (``image``, ``K``, ``cam_to_world``,
-    ``depth`` or None, ``sparse_pixels``/``sparse_points`` or None, ``name``).
-    """
-    n = len(frames)
-    if n == 0:
-        raise ValueError("view_geometry: frames is empty")
+    name: str
+    cam_to_world: np.ndarray
+    K: np.ndarray
+    image_hw: tuple[int, int]
+    depth_grid: np.ndarray
+    median_depth: float
+
+
+def frame_view(frame: Any, config: BundleConfig) -> FrameView:
+    """The geometry summary of one loaded Frame (``image``, ``K``, ``cam_to_world``, ``depth``
+    or None, ``sparse_pixels``/``sparse_points`` or None, ``name``)."""
     grid_hw = (config.covis_grid_y, config.covis_grid_x)
-    cam_to_world = np.zeros((n, 4, 4))
-    K = np.zeros((n, 3, 3))
-    image_hw = np.zeros((n, 2), np.int64)
-    depth_grid = np.zeros((n,) + grid_hw, np.float32)
-    median_depth = np.zeros(n, np.float32)
-    names = []
-    for i in progress_bar(range(n), desc="bundles: frame geometry", leave=False):
-        frame = frames[i]
-        names.append(frame.name)
-        geometry.validate_intrinsics(frame.K)
-        cam_to_world[i], K[i] = frame.cam_to_world, frame.K
-        image_hw[i] = frame.image.shape[:2]
-        if frame.depth is not None:
-            if frame.depth.shape != frame.image.shape[:2]:
-                raise ValueError(
-                    f"frame {frame.name!r}: depth {frame.depth.shape} does not match image "
-                    f"{frame.image.shape[:2]}"
-                )
-            depth_grid[i] = depth_map_grid(frame.depth, grid_hw)
-            valid = frame.depth[frame.depth > 0]
-        elif frame.sparse_points is not None and frame.sparse_pixels is not None:
-            depth_grid[i] = sparse_depth_grid(
-                frame.sparse_pixels, frame.sparse_points, frame.cam_to_world, image_hw[i], grid_hw
+    geometry.validate_intrinsics(frame.K)
+    image_hw = tuple(int(v) for v in frame.image.shape[:2])
+    depth_grid = np.zeros(grid_hw, np.float32)
+    if frame.depth is not None:
+        if frame.depth.shape != frame.image.shape[:2]:
+            raise ValueError(
+                f"frame {frame.name!r}: depth {frame.depth.shape} does not match image "
+                f"{frame.image.shape[:2]}"
             )
-            valid = depth_grid[i][depth_grid[i] > 0]
-        else:
-            valid = np.zeros(0, np.float32)
-        median_depth[i] = np.median(valid) if valid.size else 0.0
+        depth_grid = depth_map_grid(frame.depth, grid_hw)
+        valid = frame.depth[frame.depth > 0]
+    elif frame.sparse_points is not None and frame.sparse_pixels is not None:
+        depth_grid = sparse_depth_grid(
+            frame.sparse_pixels, frame.sparse_points, frame.cam_to_world, image_hw, grid_hw
+        )
+        valid = depth_grid[depth_grid > 0]
+    else:
+        valid = np.zeros(0, np.float32)
+    median = float(np.median(valid)) if valid.size else 0.0
+    return FrameView(
+        str(frame.name),
+        np.asarray(frame.cam_to_world),
+        np.asarray(frame.K),
+        image_hw,
+        depth_grid,
+        median,
+    )
+
+
+def stack_views(views: Sequence[FrameView], config: BundleConfig) -> ViewGeometry:
+    """:class:`ViewGeometry` of per-frame summaries; unknown depths fall back to the scene's
+    median, then ``config.fallback_depth_m``."""
+    if not views:
+        raise ValueError("view_geometry: frames is empty")
+    median_depth = np.array([v.median_depth for v in views], np.float32)
     known = median_depth > 0
     scene_depth = np.median(median_depth[known]) if known.any() else config.fallback_depth_m
     median_depth[~known] = scene_depth
-    return ViewGeometry(tuple(names), cam_to_world, K, image_hw, depth_grid, median_depth)
+    return ViewGeometry(
+        tuple(v.name for v in views),
+        np.stack([v.cam_to_world for v in views]).astype(np.float64),
+        np.stack([v.K for v in views]).astype(np.float64),
+        np.array([v.image_hw for v in views], np.int64),
+        np.stack([v.depth_grid for v in views]),
+        median_depth,
+    )
+
+
+def view_geometry(frames: Any, config: BundleConfig) -> ViewGeometry:
+    """Loads every frame once (progress bar) and summarises its geometry for retrieval.
+
+    ``frames``: a FrameList or any sequence of Frames (see :func:`frame_view`).
+    """
+    views = [
+        frame_view(frames[i], config)
+        for i in progress_bar(range(len(frames)), desc="bundles: frame geometry", leave=False)
+    ]
+    return stack_views(views, config)
 
 
 @functools.partial(jax.jit, static_argnames="grid_hw")
