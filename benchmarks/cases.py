@@ -3,6 +3,7 @@ or raises :class:`Skip` when the module it measures does not exist yet or torch 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import importlib
 import json
@@ -53,6 +54,7 @@ class Context:
     real_steps: bool = True  # also time sgl_jax.train's steps (not only the twin step)
     peak_size: int = 2048  # matmul timed in every alternation: the peak under the same load
     lead_in: bool = True  # an untimed call before each timed one (off in smoke runs)
+    conv_ab: bool = False  # train cases: also time the steps with XLA's own conv gradients
 
     def alternate(self, fns: dict[str, Callable[[], object]]) -> dict[str, list[float]]:
         """:func:`time_alternating` of ``fns`` plus a fp32 NumPy matmul ("peak") in the loop."""
@@ -294,6 +296,26 @@ def default_train_step(params: model.SGLParams, shape: Shape):
     return "train_stage1", stage1_step(train, params, batch_np)[1]
 
 
+@contextlib.contextmanager
+def conv_gradients(choice: str):
+    """Traces inside use ``SGL_CONV_GRADIENTS=choice`` (``model.conv_gradient_rewrites``).
+
+    jit caches traces, so the caches are cleared on entry and exit: functions compiled inside
+    keep the choice, functions traced later get the previous setting again.
+    """
+    previous = os.environ.get(model.CONV_GRADIENTS_ENV)
+    os.environ[model.CONV_GRADIENTS_ENV] = choice
+    jax.clear_caches()
+    try:
+        yield
+    finally:
+        if previous is None:
+            os.environ.pop(model.CONV_GRADIENTS_ENV)
+        else:
+            os.environ[model.CONV_GRADIENTS_ENV] = previous
+        jax.clear_caches()
+
+
 def run_forward(ctx: Context, shape: Shape) -> list[dict]:
     cfg = model_config(shape.net, ctx.smoke)
     params = random_params(cfg)
@@ -336,6 +358,15 @@ def run_train(ctx: Context, shape: Shape) -> list[dict]:
         flops["stage1"] = xla_flops(stage1)
     elif ctx.real_steps:
         print("  sgl_jax.train cannot be imported: only the twin step is timed", file=sys.stderr)
+    if ctx.conv_ab:
+        with conv_gradients("off"):
+            step, carry = jax_twin_step(params, images)
+            twin_xla = step.lower(*carry, images).compile()
+            fns["twin_xla_grads"] = Carry(twin_xla, carry, images)
+            flops["twin_xla_grads"] = xla_flops(twin_xla)
+            if train is not None:
+                stage1_xla, fns["stage1_xla_grads"] = stage1_step(train, params, batch_np)
+                flops["stage1_xla_grads"] = xla_flops(stage1_xla)
     torch = torch_or_skip(ctx)
     if torch is not None:
         fns["torch"] = torch_train_fn(torch, cfg, batch_np)
@@ -369,6 +400,23 @@ def run_train(ctx: Context, shape: Shape) -> list[dict]:
                 "torch column is the twin step",
             )
         )
+    for kind in ("twin", "stage1"):
+        if f"{kind}_xla_grads" in fns:
+            rows.append(
+                result(
+                    f"train_{kind}_xla_grads/{shape.tag}",
+                    ctx,
+                    times[f"{kind}_xla_grads"],
+                    times.get("torch"),
+                    flops[f"{kind}_xla_grads"],
+                    items=shape.batch,
+                    peak_gflops=peak,
+                    unit="ms per step",
+                    note=f"train_{kind} with SGL_CONV_GRADIENTS=off (XLA's own conv gradients), "
+                    "in the same alternation",
+                    rewrites_speedup=median(times[f"{kind}_xla_grads"]) / median(times[kind]),
+                )
+            )
     return rows
 
 
@@ -615,3 +663,85 @@ def run_peak_rss(ctx: Context, shape: Shape, steps: int) -> list[dict]:
             "load_avg_1min": load_average(),
         }
     ]
+
+
+BUNDLE_SCENE = "redkitchen-dev"  # real 7-Scenes frames beside the checkout (400 training)
+BUNDLE_SMOKE_SCENE = "redkitchen-sample"
+BUNDLE_SMOKE_FRAMES = 6
+BUNDLE_ERROR_PAIRS = 100  # pairs drawn (fixed seed) for the ground-truth match errors
+
+
+def _error_summary(errors: dict[str, np.ndarray], prefix: str) -> dict[str, float]:
+    """Median and tail fractions (percent) of :func:`bundles.ground_truth_errors`."""
+    epipolar, transfer = errors["epipolar"], errors["transfer"]
+    transfer = transfer[np.isfinite(transfer)]
+    out = {}
+    for name, values, tails in (("epipolar", epipolar, (4,)), ("transfer", transfer, (4, 8))):
+        out[f"{prefix}{name}_px_median"] = float(np.median(values)) if len(values) else None
+        for tail in tails:
+            share = 100.0 * float(np.mean(values > tail)) if len(values) else None
+            out[f"{prefix}{name}_over_{tail}px_pct"] = share
+    return out
+
+
+def run_bundle_prep(ctx: Context) -> list[dict]:
+    """``bundles.build_bundle_table`` from scratch (empty cache) on the training frames of the
+    real 7-Scenes dev scene with the 7-Scenes CPU preset's bundle settings: pairs/s end to end
+    (frame loading, co-visibility, SIFT, matching, verification, saving), verified matches per
+    pair and, on a fixed sample of pairs, their error under the ground-truth poses and depth
+    (raw, and one match per patch at the preset's training resolution: the bundle loss's
+    inputs). Smoke: the first frames of the redkitchen sample, one repeat."""
+    import tempfile
+
+    from sgl_jax import bundles
+    from sgl_jax.data import open_scene
+
+    root = shared_7scenes()
+    name = BUNDLE_SMOKE_SCENE if ctx.smoke else BUNDLE_SCENE
+    if not (root / name).is_dir():
+        raise Skip(f"7-Scenes scene {name} not found at {root}")
+    config = load_preset("7scenes", "cpu")
+    frames = open_scene(name, root, config=config.data).split("train")
+    if ctx.smoke:
+        frames = [frames[i] for i in range(BUNDLE_SMOKE_FRAMES)]
+    k = 2 if ctx.smoke else config.train.bundle_size
+    tables = []
+
+    def build():
+        with tempfile.TemporaryDirectory(prefix="sgl-bench-bundles-") as cache:
+            tables.append(bundles.build_bundle_table(frames, cache, config.bundle, k))
+
+    # Seconds per build: one repeat in smoke runs, else three (min/median/max reported).
+    times = time_alternating({"jax": build}, 1 if ctx.smoke else 3, warmup=0)["jax"]
+    table = tables[-1]
+    pairs = len(table.pairs)
+    counts = np.diff(table.offsets)
+    sample = np.random.default_rng(0).choice(pairs, min(pairs, BUNDLE_ERROR_PAIRS), replace=False)
+    sample.sort()
+    hw = (config.data.image_height, config.data.image_width)
+    scale = (hw[1] / table.image_hw[0, 1], hw[0] / table.image_hw[0, 0])
+    raw = bundles.ground_truth_errors(table, frames, sample)
+    patches = bundles.ground_truth_errors(table, frames, sample, hw, scale)
+    patch_counts = np.bincount(np.searchsorted(sample, patches["pair"]), minlength=len(sample))
+    row = result(
+        f"bundle_prep/7scenes-{name}/{len(frames)}frames/k{k}",
+        ctx,
+        times,
+        None,
+        None,
+        items=pairs,
+        unit="ms per build_bundle_table from scratch; items_per_s = pairs/s",
+        note=f"BundleConfig of the 7scenes cpu preset (sift_scale={config.bundle.sift_scale}, "
+        f"workers={config.bundle.workers or os.cpu_count()}); errors on {len(sample)} pairs",
+        jax_ms_max=max(times),
+        pairs=pairs,
+        pairs_per_s_median=pairs * 1e3 / median(times),
+        matches_per_pair_median=float(np.median(counts)),
+        matches_per_pair_p10=float(np.percentile(counts, 10)),
+        pairs_without_matches=int((counts == 0).sum()),
+        patch_matches_per_pair_median=float(np.median(patch_counts)),
+        patch_resolution=f"{hw[0]}x{hw[1]}",
+        **_error_summary(raw, "raw_"),
+        **_error_summary(patches, "patch_"),
+    )
+    return [row]

@@ -2,12 +2,14 @@
 
 Times, in one process, the jitted forward and train steps of the paper-size and CPU-preset
 nets against the PyTorch twin (run alternately), their XLA FLOPs and fraction of an fp32 matmul
-peak measured in the same run, PnP+RANSAC, ``predict``, batch evaluation, the data pipeline and
-the peak RSS of a training process. Prints a table; ``--json`` writes ``{"meta", "cases",
-"skipped"}`` where each case has name, jax_ms, torch_ms, speedup_vs_torch (torch_ms / jax_ms),
-flops, gflops_per_s and fraction_of_matmul_peak. Cases whose module does not exist yet are
-listed under "skipped" with the reason. ``--cases`` takes fnmatch patterns on case names
-(``'forward/*'``, ``'train*/paper/*'``).
+peak measured in the same run, PnP+RANSAC, ``predict``, batch evaluation, the data pipeline,
+the stage-2 bundle preparation on real 7-Scenes frames and the peak RSS of a training process.
+Prints a table; ``--json`` writes ``{"meta", "cases", "skipped"}``: ``meta`` records versions,
+XLA flags, load and the CPU (model and instruction-set flags, ``timing.cpu_info``); each case
+has name, jax_ms, torch_ms, speedup_vs_torch (torch_ms / jax_ms), flops, gflops_per_s and
+fraction_of_matmul_peak. Cases whose module or data does not exist are listed under
+"skipped" with the reason. ``--cases`` takes fnmatch patterns on case names (``'forward/*'``,
+``'train*/paper/*'``).
 """
 
 from __future__ import annotations
@@ -68,6 +70,7 @@ def plan(smoke: bool):
         (f"evaluate/{eval_shape.tag}", partial(cases.run_evaluate, shape=eval_shape, frames=frames))
     )
     entries.append(("data_pipeline", cases.run_pipeline))
+    entries.append(("bundle_prep", cases.run_bundle_prep))
     entries.append(
         (f"peak_rss/{rss.tag}", partial(cases.run_peak_rss, shape=rss, steps=1 if smoke else 2))
     )
@@ -125,6 +128,11 @@ def main(argv: list[str] | None = None) -> dict:
         "--twin-only", action="store_true", help="train cases: time the twin step only"
     )
     parser.add_argument(
+        "--conv-ab",
+        action="store_true",
+        help="train cases: also time the steps with SGL_CONV_GRADIENTS=off in the same run",
+    )
+    parser.add_argument(
         "--no-xla-config", action="store_true", help="keep XLA's default flags (for comparisons)"
     )
     args = parser.parse_args(argv)
@@ -149,6 +157,7 @@ def main(argv: list[str] | None = None) -> dict:
         real_steps=not args.twin_only,
         peak_size=256 if args.smoke else 2048,
         lead_in=not args.smoke,
+        conv_ab=args.conv_ab,
     )
     rows, skipped = [], []
     started = time.perf_counter()
@@ -177,7 +186,9 @@ def main(argv: list[str] | None = None) -> dict:
         "backend": jax.default_backend(),
         "cpu_count": os.cpu_count(),
         "machine": platform.processor() or platform.machine(),
+        "cpu": timing.cpu_info(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "conv_gradients": os.environ.get("SGL_CONV_GRADIENTS", "auto"),
         "matmul_peak_gflops": peak,
         "load_avg_start": load_start,
         "load_avg_end": timing.load_average(),

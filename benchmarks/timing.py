@@ -1,11 +1,14 @@
-"""Timing primitives: alternating JAX/PyTorch repeats, the fp32 matmul peak, XLA FLOPs, load."""
+"""Timing primitives: alternating JAX/PyTorch repeats, the fp32 matmul peak, XLA FLOPs, load,
+and which CPU the run had (model and instruction-set flags)."""
 
 from __future__ import annotations
 
 import os
+import platform
 import statistics
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
@@ -13,6 +16,47 @@ import numpy as np
 def load_average() -> float:
     """1-minute load average (other processes share the cores; recorded with every case)."""
     return os.getloadavg()[0]
+
+
+# Instruction-set flags that decide which kernels XLA, oneDNN and PyTorch pick on x86 (the
+# CPU kinds this project runs on differ in exactly these: AVX2-only EPYC vs AVX-512/AMX Xeon).
+KEY_CPU_FLAGS = (
+    "avx2",
+    "fma",
+    "avx512f",
+    "avx512bw",
+    "avx512vl",
+    "avx512_vnni",
+    "avx512_bf16",
+    "avx512_fp16",
+    "amx_tile",
+    "amx_bf16",
+    "amx_int8",
+)
+
+
+def cpu_info(cpuinfo: str | None = None) -> dict:
+    """The CPU of this run: ``model``, ``vendor``, ``flags`` (all, sorted), ``key_flags`` (the
+    :data:`KEY_CPU_FLAGS` it has) and ``logical_cpus``; parsed from ``/proc/cpuinfo`` (text
+    given or read), falling back to :mod:`platform` where that file does not exist."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            cpuinfo = ""
+    fields: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        key, sep, value = line.partition(":")
+        if sep and key.strip() not in fields:  # the first processor's entry
+            fields[key.strip()] = value.strip()
+    flags = sorted(set(fields.get("flags", "").split()))
+    return {
+        "model": fields.get("model name") or platform.processor() or platform.machine(),
+        "vendor": fields.get("vendor_id"),
+        "logical_cpus": os.cpu_count(),
+        "key_flags": [flag for flag in KEY_CPU_FLAGS if flag in flags],
+        "flags": flags,
+    }
 
 
 def time_alternating(

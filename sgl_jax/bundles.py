@@ -59,6 +59,7 @@ MATCH_FIELDS = (
     "min_matches",
 )
 _MIN_FUNDAMENTAL_POINTS = 8
+_GROUND_TRUTH_FRAMES = 64  # frames ground_truth_errors keeps loaded
 Features = tuple[np.ndarray, np.ndarray]  # pixels [F, 2] float32, descriptors [F, 128] uint8
 
 
@@ -404,6 +405,70 @@ def build_bundle_table(
     )
     _save_table(path, key, table)
     return table
+
+
+def ground_truth_errors(
+    table: BundleTable,
+    frames: Any,
+    pair_ids: np.ndarray | None = None,
+    image_hw: tuple[int, int] | None = None,
+    pixel_scale: tuple[float, float] = (1.0, 1.0),
+) -> dict[str, np.ndarray]:
+    """Errors of cached matches under the frames' ground truth (poses, K, depth), host NumPy.
+
+    ``pair_ids`` [P'] rows of ``table.pairs`` (default all). With ``image_hw`` the matches are
+    first reduced to one per patch of the network image (:func:`downsample_to_patches`, the
+    bundle loss's inputs) and errors are in its pixels, else in the cached images' pixels.
+    Returns per match: ``pair`` [M] int64 (row of table.pairs), ``epipolar`` [M] (distance of
+    the pixel in b to the ground-truth epipolar line of its match in a) and ``transfer`` [M]
+    (distance between the pixel in b and a's pixel back-projected at a's depth and projected
+    into b: the bundle-loss residual of ground-truth points; NaN where a has no depth).
+    """
+    pair_ids = np.arange(len(table.pairs)) if pair_ids is None else np.asarray(pair_ids)
+    scale = np.asarray(pixel_scale, np.float64)
+    loaded: dict[int, Any] = {}
+    out: dict[str, list[np.ndarray]] = {"pair": [], "epipolar": [], "transfer": []}
+    for p in pair_ids.tolist():
+        a, b = (int(v) for v in table.pairs[p])
+        pa, pb, ratio = table.pair_matches(a, b)
+        if image_hw is not None:
+            _, _, pa, pb, _ = downsample_to_patches(pa, pb, ratio, image_hw, pixel_scale)
+            pa, pb = pa / scale, pb / scale
+        for i in (a, b):
+            if i not in loaded:
+                loaded[i] = frames[i]
+                if len(loaded) > _GROUND_TRUTH_FRAMES:  # pairs are sorted: evict the oldest
+                    loaded.pop(next(iter(loaded)))
+        fa, fb = loaded[a], loaded[b]
+        Ra, ta = geometry.world_to_cam_from_matrix(np.asarray(fa.cam_to_world, np.float64))
+        Rb, tb = geometry.world_to_cam_from_matrix(np.asarray(fb.cam_to_world, np.float64))
+        R, t = Rb @ Ra.T, tb - Rb @ Ra.T @ ta  # camera a -> camera b
+        Ka_inv = np.linalg.inv(np.asarray(fa.K, np.float64))
+        F = (
+            np.linalg.inv(np.asarray(fb.K, np.float64)).T
+            @ np.asarray(geometry.skew(t))
+            @ R
+            @ Ka_inv
+        )
+        ha = np.c_[pa, np.ones(len(pa))].astype(np.float64)
+        hb = np.c_[pb, np.ones(len(pb))].astype(np.float64)
+        lines = ha @ F.T
+        epipolar = np.abs(np.sum(lines * hb, 1)) / np.hypot(lines[:, 0], lines[:, 1])
+        transfer = np.full(len(pa), np.nan)
+        if fa.depth is not None:
+            height, width = fa.depth.shape
+            col = np.clip(np.floor(pa[:, 0]).astype(np.int64), 0, width - 1)
+            row = np.clip(np.floor(pa[:, 1]).astype(np.int64), 0, height - 1)
+            z = fa.depth[row, col].astype(np.float64)
+            in_b = (ha @ Ka_inv.T * z[:, None]) @ R.T + t
+            projected = in_b @ np.asarray(fb.K, np.float64).T
+            projected = projected[:, :2] / np.where(projected[:, 2:] > 0, projected[:, 2:], np.nan)
+            transfer = np.where(z > 0, np.linalg.norm(projected - pb, axis=1), np.nan)
+        factor = 1.0 if image_hw is None else float(np.sqrt(np.prod(scale)))
+        out["pair"].append(np.full(len(pa), p, np.int64))
+        out["epipolar"].append(epipolar * factor)
+        out["transfer"].append(transfer * factor)
+    return {name: np.concatenate(parts) if parts else np.zeros(0) for name, parts in out.items()}
 
 
 def _run_starts(sorted_values: np.ndarray) -> np.ndarray:

@@ -12,13 +12,15 @@ branch: confidence block (3x3 convs 32 s1, 64 s2, 128 s2, 256 s2) and refinement
 1x1 512 ReLU -> 1x1 512 ReLU -> 3x3 conv to 3, plus the scene centre -> Coord ``[h, w, 3]``.
 ``h = H / 8``, ``w = W / 8``. Widths scale by ``ModelConfig.width`` except the 64 confidence
 channels and the 3 coordinate channels. Convolutions keep XLA's forward but take rewritten
-gradients that run faster on XLA:CPU (``_conv_general_dilated``; docs/PERFORMANCE.md).
+gradients that run faster on XLA:CPU (``_conv_general_dilated``; docs/PERFORMANCE.md); the
+environment variable ``SGL_CONV_GRADIENTS`` (:func:`conv_gradient_rewrites`) switches them.
 """
 
 from __future__ import annotations
 
 import functools
 import math
+import os
 
 import chex
 import flax
@@ -164,6 +166,28 @@ def _stride2_conv_bwd(residuals, dy):
 _stride2_conv.defvjp(_stride2_conv_fwd, _stride2_conv_bwd)
 
 
+CONV_GRADIENTS_ENV = "SGL_CONV_GRADIENTS"
+CONV_GRADIENTS_CHOICES = ("auto", "on", "off")
+
+
+def conv_gradient_rewrites() -> bool:
+    """Whether convs traced now take the rewritten gradients (``_conv_general_dilated``).
+
+    ``SGL_CONV_GRADIENTS``: ``auto`` (default) rewrites on the CPU backend only (measured
+    there; cuDNN has its own gradients), ``on`` everywhere, ``off`` never (XLA's own
+    gradients). Read when a function is traced: set it before the first jit call (or call
+    ``jax.clear_caches()`` after changing it). An environment variable rather than a
+    ``ModelConfig`` field because it changes speed, not the network, so checkpoints must not
+    depend on it.
+    """
+    choice = os.environ.get(CONV_GRADIENTS_ENV, "auto").strip().lower() or "auto"
+    if choice not in CONV_GRADIENTS_CHOICES:
+        raise ValueError(
+            f"{CONV_GRADIENTS_ENV}={choice!r}: expected one of {', '.join(CONV_GRADIENTS_CHOICES)}"
+        )
+    return choice == "on" or (choice == "auto" and jax.default_backend() == "cpu")
+
+
 def _conv_general_dilated(
     lhs,
     rhs,
@@ -177,7 +201,8 @@ def _conv_general_dilated(
 ):
     """``lax.conv_general_dilated`` for ``nn.Conv`` with faster gradients on XLA:CPU.
 
-    On the CPU backend, plain NHWC convs with a kernel larger than 1x1 go through
+    Where :func:`conv_gradient_rewrites` (default: the CPU backend), plain NHWC convs with
+    a kernel larger than 1x1 go through
     ``_conv_stride1`` (stride 1) or ``_stride2_conv`` (3x3, stride 2, pad 1, even height and
     width, fewer than 128 input channels: from 128 on XLA's own gradients were as fast).
     Same values as ``lax.conv_general_dilated``.
@@ -185,7 +210,7 @@ def _conv_general_dilated(
     strides = tuple(window_strides)
     padding = tuple(map(tuple, padding))
     plain = (
-        jax.default_backend() == "cpu"  # measured there only; cuDNN has its own gradients
+        conv_gradient_rewrites()
         and feature_group_count == 1
         and precision is None
         and all(d == 1 for d in (lhs_dilation or (1, 1)) + (rhs_dilation or (1, 1)))

@@ -159,3 +159,90 @@ def test_configure_xla_warns_once_the_backend_is_up(monkeypatch):
         warnings.simplefilter("always")
         assert runtime.configure_xla_for_cpu(["--xla_cpu_enable_fast_math=false"]) == ""
     assert any("after JAX initialised" in str(w.message) for w in caught)
+
+
+_CPUINFO = """processor\t: 0
+vendor_id\t: GenuineIntel
+model name\t: Intel(R) Xeon(R) Platinum 8480+
+flags\t\t: fpu sse2 avx2 fma avx512f avx512bw amx_tile avx512_bf16 amx_bf16
+
+processor\t: 1
+vendor_id\t: GenuineIntel
+model name\t: Intel(R) Xeon(R) Platinum 8480+
+flags\t\t: fpu sse2 avx2 fma avx512f avx512bw amx_tile avx512_bf16 amx_bf16
+"""
+
+
+def test_cpu_info_reads_model_and_flags():
+    from benchmarks import timing
+
+    info = timing.cpu_info(_CPUINFO)
+    assert info["model"] == "Intel(R) Xeon(R) Platinum 8480+"
+    assert info["vendor"] == "GenuineIntel"
+    assert info["key_flags"] == ["avx2", "fma", "avx512f", "avx512bw", "avx512_bf16"] + [
+        "amx_tile",
+        "amx_bf16",
+    ]
+    assert info["flags"] == sorted(_CPUINFO.split("flags\t\t: ")[1].split("\n")[0].split())
+    amd = timing.cpu_info("vendor_id\t: AuthenticAMD\nmodel name\t: AMD EPYC\nflags\t: avx2 fma\n")
+    assert amd["key_flags"] == ["avx2", "fma"] and amd["model"] == "AMD EPYC"
+    assert timing.cpu_info()["model"]  # this machine: /proc/cpuinfo or platform
+
+
+def test_bundle_prep_case_on_real_frames(shared_7scenes, monkeypatch):
+    # Smoke size: the first frames of the redkitchen sample, k = 2, one build.
+    monkeypatch.setattr(cases, "shared_7scenes", lambda: shared_7scenes)
+    ctx = cases.Context(smoke=True, repeats=1, peak_gflops=None, use_torch=False)
+    (row,) = cases.run_bundle_prep(ctx)
+    assert (
+        row["name"] == f"bundle_prep/7scenes-redkitchen-sample/{cases.BUNDLE_SMOKE_FRAMES}frames/k2"
+    )
+    assert row["pairs"] >= cases.BUNDLE_SMOKE_FRAMES - 1
+    assert row["items_per_s"] == pytest.approx(row["pairs"] * 1e3 / row["jax_ms"])
+    assert row["matches_per_pair_median"] >= 100 and row["pairs_without_matches"] == 0
+    assert 0 < row["patch_matches_per_pair_median"] <= row["matches_per_pair_median"]
+    # Consecutive real frames under ground-truth poses: verified matches sit on their
+    # epipolar lines to about a pixel (7-Scenes poses and depth are not exact).
+    assert row["raw_epipolar_px_median"] < 1.5 and row["raw_epipolar_over_4px_pct"] < 3.0
+    assert row["patch_transfer_px_median"] < row["raw_transfer_px_median"]
+
+
+def test_gpu_train_summary_from_metrics(tmp_path):
+    from benchmarks import gpu_train
+
+    rows = [
+        {"event": "train", "step": 10, "wall_s": 5.0, "loss": 2.0, "steps_per_second": 2.0},
+        {"step": 20, "time": 1010.0, "loss": 1.0, "steps_per_second": 2.5},  # old row: no event
+        {"event": "eval", "step": 10, "wall_s": 6.0, "test_median_cm": 30.0, "test_median_deg": 9},
+        {"event": "eval", "step": 20, "time": 1012.0, "test_median_cm": 8.0, "test_median_deg": 3},
+    ]
+    path = tmp_path / "metrics.jsonl"
+    path.write_text("\n".join(json.dumps(r) for r in rows) + "\n\n")
+    train_rows, eval_rows = gpu_train.read_metrics(path)
+    assert [r["step"] for r in train_rows] == [10, 20] and len(eval_rows) == 2
+    summary = gpu_train.summarise(train_rows, eval_rows, start_time=1000.0)
+    assert summary["steps_done"] == 20 and summary["steps_per_second"] == 2.5
+    assert summary["first_reached"] == {"10cm_5deg": {"step": 20, "wall_s": 12.0}, "5cm_2deg": None}
+    assert [e["wall_s"] for e in summary["evaluations"]] == [6.0, 12.0]
+    assert gpu_train.read_metrics(tmp_path / "missing.jsonl") == ([], [])
+
+
+def test_gpu_train_runs_on_cpu(tmp_path):
+    # The GPU script's training half with tiny settings on CPU, so that it cannot rot.
+    from benchmarks import gpu_train
+
+    out = tmp_path / "gpu.json"
+    out.write_text(json.dumps({"cases": []}))
+    argv = ["--json", str(out), "--workdir", str(tmp_path / "w"), "--scene-preset", "small"]
+    argv += ["--train-frames", "3", "--test-frames", "2", "--preset", "cpu", "--steps", "2"]
+    argv += ["--eval-every", "1", "--eval-frames", "2", "--budget-s", "500"]
+    argv += ["--set", "train.batch_size=2", "--set", "train.log_every=1"]
+    assert gpu_train.main(argv) == 0
+    report = json.loads(out.read_text())
+    assert report["cases"] == []  # merged, not overwritten
+    run = report["stage1_run"]
+    assert run["render"]["returncode"] == 0 and run["train"]["returncode"] == 0, run
+    assert run["steps_done"] == 2 and not run["train"]["timed_out"]
+    _, eval_rows = gpu_train.read_metrics(tmp_path / "w" / "run" / "metrics.jsonl")
+    assert len(run["evaluations"]) == len(eval_rows)
+    assert gpu_train.main(["--json", str(out), "--steps", "0"]) == 2

@@ -196,6 +196,82 @@ def test_matches_agree_with_homography(frames):
     assert len(far[0]) == 0
 
 
+def test_mutual_nearest_neighbours_equal_brute_force():
+    rng = np.random.default_rng(5)
+    desc_a = rng.integers(0, 256, (300, 128)).astype(np.uint8)
+    # b: noisy copies of some of a's rows (true matches) plus unrelated rows.
+    noisy = np.clip(desc_a[:120].astype(int) + rng.integers(-20, 21, (120, 128)), 0, 255)
+    desc_b = np.r_[noisy, rng.integers(0, 256, (200, 128))].astype(np.uint8)
+    qa, tb, ratio = bundles.mutual_nearest_neighbours(desc_a, desc_b)
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    fa, fb = desc_a.astype(np.float32), desc_b.astype(np.float32)
+    knn = matcher.knnMatch(fa, fb, k=2)
+    backward = np.array([m.trainIdx for m in matcher.match(fb, fa)])
+    best = np.array([m[0].trainIdx for m in knn])
+    ref_ratio = np.array([m[0].distance / m[1].distance for m in knn], np.float32)
+    mutual = np.flatnonzero(backward[best] == np.arange(len(fa)))
+    np.testing.assert_array_equal(qa, mutual)
+    np.testing.assert_array_equal(tb, best[mutual])
+    np.testing.assert_allclose(ratio, ref_ratio[mutual], rtol=1e-6)
+    assert set(range(120)) <= set(qa[tb == qa].tolist())  # every planted match is found
+
+
+def test_sift_scale_reports_pixels_of_the_given_image(frames):
+    config = BundleConfig(sift_scale=0.5)
+    features = [bundles.sift_features(frames[i].image, config) for i in (0, 1)]
+    full = bundles.sift_features(frames[0].image, BundleConfig(sift_scale=1.0))
+    assert features[0][1].dtype == np.uint8 and len(features[0][0]) < len(full[0])
+    pixels = features[0][0]
+    assert pixels[:, 0].max() > WIDTH * 0.8 and pixels[:, 1].max() > HEIGHT * 0.8
+    pa, pb, _ = bundles.match_features(features[0], features[1], config)
+    assert len(pa) >= 30
+    # Keypoints found at half size, mapped back: the true homography of the full images holds.
+    error = np.linalg.norm(_apply(_gt_map(0, 1), pa) - pb, axis=1)
+    assert np.median(error) < 1.0 and error.max() < 4.0
+    with pytest.raises(ValueError, match="sift_scale"):
+        bundles.sift_features(frames[0].image, BundleConfig(sift_scale=0.0))
+
+
+def test_ground_truth_errors_against_homography(frames, tmp_path):
+    config = BundleConfig(max_tracks=64)
+    table = bundles.build_bundle_table(frames, tmp_path, config, k=2)
+    errors = bundles.ground_truth_errors(table, frames)
+    assert len(errors["pair"]) == len(table.ratio) == len(errors["transfer"])
+    for p, (a, b) in enumerate(table.pairs.tolist()):
+        pa, pb, _ = table.pair_matches(a, b)
+        rows = errors["pair"] == p
+        reference = np.linalg.norm(_apply(_gt_map(a, b), pa) - pb, axis=1)
+        # The depth is read at the pixel containing the match (a plane: nearly exact).
+        np.testing.assert_allclose(errors["transfer"][rows], reference, atol=0.05)
+        # The true point lies on the epipolar line: its distance to the line is shorter.
+        assert np.all(errors["epipolar"][rows] <= reference + 0.05)
+    # Patch-level errors at half resolution: one match per patch, half the pixels.
+    half = bundles.ground_truth_errors(
+        table, frames, np.array([0]), (HEIGHT // 2, WIDTH // 2), (0.5, 0.5)
+    )
+    patches = bundles.downsample_to_patches(
+        *table.pair_matches(0, 1), (HEIGHT // 2, WIDTH // 2), (0.5, 0.5)
+    )
+    assert len(half["pair"]) == len(patches[0]) < np.diff(table.offsets)[0]
+    reference = np.linalg.norm(_apply(_gt_map(0, 1), patches[2] / 0.5) - patches[3] / 0.5, axis=1)
+    np.testing.assert_allclose(half["transfer"], reference * 0.5, atol=0.05)
+    # Without depth in image a there is no transfer error, the epipolar one remains.
+    no_depth = [dataclasses.replace(f, depth=None) for f in frames]
+    blind = bundles.ground_truth_errors(table, no_depth, np.array([0]))
+    assert np.all(np.isnan(blind["transfer"])) and np.all(np.isfinite(blind["epipolar"]))
+
+
+def test_thread_count_does_not_change_the_table(frames, tmp_path):
+    tables = [
+        bundles.build_bundle_table(frames, tmp_path / str(w), BundleConfig(workers=w), k=2)
+        for w in (1, 3)
+    ]
+    for field in dataclasses.fields(bundles.BundleTable):
+        np.testing.assert_array_equal(
+            getattr(tables[0], field.name), getattr(tables[1], field.name)
+        )
+
+
 # Putative matches (x_a, y_a, x_b, y_b) of two synthetic-room frames seeing mostly one wall:
 # OpenCV 5.1's USAC_MAGSAC fundamental matrix raises cv2.error ("!model.empty()") on them.
 _PLANAR_MATCHES = np.array(

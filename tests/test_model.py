@@ -188,6 +188,31 @@ def test_which_convs_take_the_gradient_rewrites(width, expected):
     assert jaxpr.count("custom_vjp_call") == expected
 
 
+def test_conv_gradient_switch(monkeypatch):
+    # SGL_CONV_GRADIENTS=off traces XLA's own gradients; the values and gradients agree.
+    config = ModelConfig(width=0.125, spatial_layers=2)
+    params = init_params(jax.random.PRNGKey(0), config)
+    images = jnp.asarray(np.random.default_rng(0).integers(0, 256, (1, 32, 48, 3)), jnp.float32)
+
+    def loss(variables):
+        coords, conf = apply(params.replace(variables=variables), images)
+        return jnp.sum(coords**2) + jnp.sum(conf)
+
+    results = {}
+    for choice, rewrites in (("off", 0), ("on", 14), ("auto", 14)):
+        monkeypatch.setenv(model.CONV_GRADIENTS_ENV, choice)
+        jaxpr = str(jax.make_jaxpr(loss)(params.variables))
+        assert jaxpr.count("custom_vjp_call") == rewrites
+        results[choice] = jax.grad(loss)(params.variables)
+    for got, expected in zip(
+        jax.tree.leaves(results["on"]), jax.tree.leaves(results["off"]), strict=True
+    ):
+        np.testing.assert_allclose(got, expected, rtol=2e-4, atol=2e-4)
+    monkeypatch.setenv(model.CONV_GRADIENTS_ENV, "fast")
+    with pytest.raises(ValueError, match="SGL_CONV_GRADIENTS"):
+        model.conv_gradient_rewrites()
+
+
 def test_odd_and_one_by_one_convs_stay_on_lax():
     x = jnp.ones((1, 7, 8, 2))
     for w, strides, padding in (
