@@ -705,14 +705,16 @@ def run_bundle_prep(ctx: Context) -> list[dict]:
     if ctx.smoke:
         frames = [frames[i] for i in range(BUNDLE_SMOKE_FRAMES)]
     k = 2 if ctx.smoke else config.train.bundle_size
-    tables = []
+    tables, cpu_s = [], []
 
     def build():
+        cpu = time.process_time()  # all threads of this process: robust to other processes
         with tempfile.TemporaryDirectory(prefix="sgl-bench-bundles-") as cache:
             tables.append(bundles.build_bundle_table(frames, cache, config.bundle, k))
+        cpu_s.append(time.process_time() - cpu)
 
-    # Seconds per build: one repeat in smoke runs, else three (min/median/max reported).
-    times = time_alternating({"jax": build}, 1 if ctx.smoke else 3, warmup=0)["jax"]
+    # A build takes about a minute: at most three repeats (min/median/max reported).
+    times = time_alternating({"jax": build}, min(ctx.repeats, 3), warmup=0)["jax"]
     table = tables[-1]
     pairs = len(table.pairs)
     counts = np.diff(table.offsets)
@@ -735,7 +737,8 @@ def run_bundle_prep(ctx: Context) -> list[dict]:
         f"workers={config.bundle.workers or os.cpu_count()}); errors on {len(sample)} pairs",
         jax_ms_max=max(times),
         pairs=pairs,
-        pairs_per_s_median=pairs * 1e3 / median(times),
+        cpu_s_median=median(cpu_s),
+        cpu_ms_per_pair=1e3 * median(cpu_s) / max(pairs, 1),
         matches_per_pair_median=float(np.median(counts)),
         matches_per_pair_p10=float(np.percentile(counts, 10)),
         pairs_without_matches=int((counts == 0).sum()),
