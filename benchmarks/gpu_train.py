@@ -49,7 +49,8 @@ def wall_of(row: dict, start_time: float | None) -> float | None:
 
 
 def summarise(train_rows: list[dict], eval_rows: list[dict], start_time: float) -> dict:
-    """Steps reached, the logged stage-1 rate, the evaluations and time to each target."""
+    """Steps reached, the logged stage-1 rate, the evaluations and time to each target
+    (``train_s``: seconds without the evaluations, where the loop logs it)."""
     last = train_rows[-1] if train_rows else {}
     reached = {}
     for cm, deg in TARGETS:
@@ -63,11 +64,18 @@ def summarise(train_rows: list[dict], eval_rows: list[dict], start_time: float) 
             None,
         )
         reached[f"{cm:g}cm_{deg:g}deg"] = (
-            None if hit is None else {"step": hit["step"], "wall_s": wall_of(hit, start_time)}
+            None
+            if hit is None
+            else {
+                "step": hit["step"],
+                "wall_s": wall_of(hit, start_time),
+                "train_s": hit.get("train_s"),
+            }
         )
     keys = (
         "step",
         "wall_s",
+        "train_s",
         "test_median_cm",
         "test_median_deg",
         "test_within_5cm_5deg",

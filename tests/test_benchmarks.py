@@ -214,7 +214,8 @@ def test_gpu_train_summary_from_metrics(tmp_path):
         {"event": "train", "step": 10, "wall_s": 5.0, "loss": 2.0, "steps_per_second": 2.0},
         {"step": 20, "time": 1010.0, "loss": 1.0, "steps_per_second": 2.5},  # old row: no event
         {"event": "eval", "step": 10, "wall_s": 6.0, "test_median_cm": 30.0, "test_median_deg": 9},
-        {"event": "eval", "step": 20, "time": 1012.0, "test_median_cm": 8.0, "test_median_deg": 3},
+        {"event": "eval", "step": 20, "time": 1012.0, "train_s": 11.0, "test_median_cm": 8.0}
+        | {"test_median_deg": 3},
     ]
     path = tmp_path / "metrics.jsonl"
     path.write_text("\n".join(json.dumps(r) for r in rows) + "\n\n")
@@ -222,7 +223,8 @@ def test_gpu_train_summary_from_metrics(tmp_path):
     assert [r["step"] for r in train_rows] == [10, 20] and len(eval_rows) == 2
     summary = gpu_train.summarise(train_rows, eval_rows, start_time=1000.0)
     assert summary["steps_done"] == 20 and summary["steps_per_second"] == 2.5
-    assert summary["first_reached"] == {"10cm_5deg": {"step": 20, "wall_s": 12.0}, "5cm_2deg": None}
+    first = {"step": 20, "wall_s": 12.0, "train_s": 11.0}
+    assert summary["first_reached"] == {"10cm_5deg": first, "5cm_2deg": None}
     assert [e["wall_s"] for e in summary["evaluations"]] == [6.0, 12.0]
     assert gpu_train.read_metrics(tmp_path / "missing.jsonl") == ([], [])
 
@@ -244,5 +246,5 @@ def test_gpu_train_runs_on_cpu(tmp_path):
     assert run["render"]["returncode"] == 0 and run["train"]["returncode"] == 0, run
     assert run["steps_done"] == 2 and not run["train"]["timed_out"]
     _, eval_rows = gpu_train.read_metrics(tmp_path / "w" / "run" / "metrics.jsonl")
-    assert len(run["evaluations"]) == len(eval_rows)
+    assert len(run["evaluations"]) == len(eval_rows) == 2  # eval_every 1, 2 steps
     assert gpu_train.main(["--json", str(out), "--steps", "0"]) == 2
