@@ -133,13 +133,15 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="sgl-gpu-train-") as scratch:
         workdir = args.workdir or Path(scratch)
         workdir.mkdir(parents=True, exist_ok=True)
-        scene, rundir = workdir / "scene", workdir / "run"
+        # Named "synthetic" under the data root, so that bin/train takes the synthetic presets.
+        scene, rundir = workdir / "synthetic", workdir / "run"
         start = time.perf_counter()
         render = [sys.executable, str(ROOT / "bin" / "make-scene"), str(scene)]
         render += ["--preset", args.scene_preset, "--train-frames", str(args.train_frames)]
         render += ["--test-frames", str(args.test_frames)]
         rendered = run(render, args.budget_s, workdir / "make-scene.log")
-        train = [sys.executable, str(ROOT / "bin" / "train"), "--scene", str(scene)]
+        train = [sys.executable, str(ROOT / "bin" / "train"), "--scene", scene.name]
+        train += ["--data-root", str(workdir)]
         train += ["--workdir", str(rundir), "--preset", args.preset, "--no-eval"]
         settings = [
             f"train.stage1_steps={args.steps}",
