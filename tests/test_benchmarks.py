@@ -95,6 +95,8 @@ def test_smoke_run_writes_the_documented_json(tmp_path):
     argv = ["--smoke", "--no-xla-config", "--json", str(out), "--cases", "forward/*", "train/*"]
     report = run.main(argv + ["pnp*", "train_stage2*"])
     assert json.loads(out.read_text()) == json.loads(json.dumps(report))
+    cpu = report["meta"]["cpu"]  # which CPU kind the figures come from
+    assert cpu["model"] and set(cpu["key_flags"]) <= set(cpu["flags"])
     by_name = {c["name"]: c for c in report["cases"]}
     assert {"forward/cpu/32x48/b1", "train_twin/cpu/32x48/b2"} <= set(by_name)
     stage2 = by_name["train_stage2/cpu/32x48/b2/n3"]
