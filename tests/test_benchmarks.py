@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from benchmarks import cases
+from benchmarks import cases, gpu_train, timing
 from sgl_jax import model, runtime
 from sgl_jax.config import ModelConfig
 
@@ -176,8 +176,6 @@ flags\t\t: fpu sse2 avx2 fma avx512f avx512bw amx_tile avx512_bf16 amx_bf16
 
 
 def test_cpu_info_reads_model_and_flags():
-    from benchmarks import timing
-
     info = timing.cpu_info(_CPUINFO)
     assert info["model"] == "Intel(R) Xeon(R) Platinum 8480+"
     assert info["vendor"] == "GenuineIntel"
@@ -210,8 +208,6 @@ def test_bundle_prep_case_on_real_frames(shared_7scenes, monkeypatch):
 
 
 def test_gpu_train_summary_from_metrics(tmp_path):
-    from benchmarks import gpu_train
-
     rows = [
         {"event": "train", "step": 10, "wall_s": 5.0, "loss": 2.0, "steps_per_second": 2.0},
         {"step": 20, "time": 1010.0, "loss": 1.0, "steps_per_second": 2.5},  # old row: no event
@@ -233,8 +229,6 @@ def test_gpu_train_summary_from_metrics(tmp_path):
 
 def test_gpu_train_runs_on_cpu(tmp_path):
     # The GPU script's training half with tiny settings on CPU, so that it cannot rot.
-    from benchmarks import gpu_train
-
     out = tmp_path / "gpu.json"
     out.write_text(json.dumps({"cases": []}))
     argv = ["--json", str(out), "--workdir", str(tmp_path / "w"), "--scene-preset", "small"]
