@@ -88,6 +88,11 @@ class SiftMap:
         return int(np.all(np.isfinite(self.points), axis=1).sum())
 
 
+def _detection(config: Config) -> Any:
+    """The bundle section's SIFT settings at the baseline's own detection scale."""
+    return dataclasses.replace(config.bundle, sift_scale=config.baseline.sift_scale)
+
+
 def global_descriptor(image: np.ndarray, width: int) -> np.ndarray:
     """Unit-norm, zero-mean grey thumbnail ``[D]`` float32 of an image ``[H, W, 3]`` uint8.
 
@@ -183,7 +188,7 @@ def build_map(
                 )
             skipped.append(bad)
             continue
-        px, desc = sift_features(frame.image, config.bundle)
+        px, desc = sift_features(frame.image, _detection(config))
         names.append(frame.name)
         kept.append(index)
         thumbs.append(global_descriptor(frame.image, settings.thumbnail_width))
@@ -289,7 +294,7 @@ def localize(
     settings = _checked(config)
     chex.assert_shape(K, (3, 3))
     start = time.perf_counter()
-    features = sift_features(image, config.bundle)
+    features = sift_features(image, _detection(config))
     if settings.matching == "retrieval":
         thumbnail = global_descriptor(image, settings.thumbnail_width)
         points2d, points3d = _matches_by_retrieval(features, thumbnail, sift_map, config)

@@ -191,10 +191,12 @@ class EvalConfig:
 class BaselineConfig:
     """The classical side-by-side (``bin/eval --baseline sift``, :mod:`sgl_jax.baseline`).
 
-    SIFT detection and pairwise matching use the ``bundle`` section's settings.
+    SIFT detection and pairwise matching use the ``bundle`` section's settings, except the
+    detection scale: the baseline's figures were measured at full resolution.
     """
 
     train_every: int = 5  # every Nth training frame goes into the SIFT map
+    sift_scale: float = 1.0  # replaces bundle.sift_scale (0.75, a speed choice of the bundles)
     matching: str = "retrieval"  # "retrieval": top-k frames by appearance; "all": every frame
     retrieval_k: int = 5  # map frames a test frame is matched to ("retrieval")
     thumbnail_width: int = 32  # global descriptor: grey thumbnail this wide, normalised
