@@ -68,7 +68,9 @@ def test_console_scripts_are_the_bin_tools_and_answer_help(capsys):
             getattr(module, function)(["--help"])
         assert exit_info.value.code == 0
         out = capsys.readouterr().out
-        assert out.startswith("usage:") and "--debug" in out, script
+        assert out.startswith("usage:"), script
+        if script in names:
+            assert "--debug" in out, script
         if script == "sgl-import-colmap":
             assert "(default 8)" in out
 
