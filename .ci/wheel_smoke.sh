@@ -13,7 +13,8 @@ python3 -m venv "$work/venv"
 bin="$work/venv/bin"
 
 cd "$work"
-for tool in sgl-train sgl-eval sgl-check-data sgl-make-scene sgl-import-colmap; do
+for tool in sgl-train sgl-eval sgl-check-data sgl-make-scene sgl-import-colmap sgl-plot-run \
+    sgl-reproduce sgl-show-bundles sgl-localize sgl-export; do
     "$bin/$tool" --help >/dev/null
     echo "$tool --help: ok"
 done

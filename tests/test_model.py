@@ -201,6 +201,7 @@ def test_conv_gradient_switch(monkeypatch):
     results = {}
     for choice, rewrites in (("off", 0), ("on", 14), ("auto", 14)):
         monkeypatch.setenv(model.CONV_GRADIENTS_ENV, choice)
+        jax.clear_caches()  # the switch is read when a function is traced
         jaxpr = str(jax.make_jaxpr(loss)(params.variables))
         assert jaxpr.count("custom_vjp_call") == rewrites
         results[choice] = jax.grad(loss)(params.variables)

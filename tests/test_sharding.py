@@ -19,10 +19,13 @@ _SETUP = textwrap.dedent(
     """
     import json, sys, jax, numpy as np
     from sgl_jax import model, sharding, train
-    from sgl_jax.config import Config, ModelConfig, TrainConfig
+    from sgl_jax.config import Config, LossConfig, ModelConfig, TrainConfig
 
     config = Config(
         model=ModelConfig(width=0.125, spatial_layers=2),
+        # A fixed anchor pixel: with the default "confidence" target, the nearly flat
+        # confidences of an untrained net make argmax ties that rounding flips between layouts.
+        loss=LossConfig(coord_target="centre"),
         train=TrainConfig(batch_size=4, stage1_steps=4, learning_rate=1e-3, warmup_steps=0),
     )
     rng = np.random.default_rng(0)

@@ -22,6 +22,8 @@ def covisible(tiny, tmp_path_factory):  # noqa: F811 - fixture argument
     """``tiny``'s config on a 64x48 scene with 40 training frames: the 8 frames of ``tiny``
     span the whole trajectory (45 deg apart), so no pair has SIFT matches; 40 give 10-24."""
     _, config, _ = tiny
+    # SIFT at full resolution: at the bundles' default 0.75 a 64x48 frame keeps too few.
+    config = dataclasses.replace(config, bundle=dataclasses.replace(config.bundle, sift_scale=1.0))
     root = tmp_path_factory.mktemp("covisible")
     scene_config = synthetic.SyntheticSceneConfig(
         width=64, height=48, train_sequences=1, train_frames=40, test_sequences=1, test_frames=2

@@ -10,11 +10,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+
+from sgl_jax.cli import common
 
 METRICS_FILE = "metrics.jsonl"
 
@@ -121,24 +122,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("workdir", help="training workdir (or its metrics.jsonl)")
     parser.add_argument("--out", default=None, help="PNG path (default <workdir>/run.png)")
     parser.add_argument("--title", default=None, help="figure title (default: the workdir)")
+    common.add_debug_flag(parser)
     args = parser.parse_args(argv)
-    source = Path(args.workdir)
-    workdir = source.parent if source.is_file() else source
-    out = Path(args.out) if args.out else workdir / "run.png"
-    if out.suffix.lower() != ".png":
-        print(f"bin/plot-run: error: --out {out} must end in .png", file=sys.stderr)
-        return 2
-    try:
-        train, evals = read_metrics(source)
-    except MetricsError as error:
-        print(f"bin/plot-run: error: {error}", file=sys.stderr)
-        return 2
-    from sgl_jax import figures
 
-    title = args.title or str(workdir)
-    path = figures.plot_run(train, evals, out, title=title)
-    print(
-        f"bin/plot-run: wrote {path} ({len(train['step'])} training rows, "
-        f"{len(evals['step'])} evaluation rows)"
-    )
-    return 0
+    def body() -> int:
+        source = Path(args.workdir)
+        workdir = source.parent if source.is_file() else source
+        out = Path(args.out) if args.out else workdir / "run.png"
+        if out.suffix.lower() != ".png":
+            raise common.BadInput(f"--out {out} must end in .png")
+        train, evals = read_metrics(source)
+        from sgl_jax import figures
+
+        path = figures.plot_run(train, evals, out, title=args.title or str(workdir))
+        print(
+            f"bin/plot-run: wrote {path} ({len(train['step'])} training rows, "
+            f"{len(evals['step'])} evaluation rows)"
+        )
+        return 0
+
+    return common.run("bin/plot-run", body, args.debug, bad_input=(MetricsError,))
