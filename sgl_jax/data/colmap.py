@@ -1,6 +1,6 @@
 """COLMAP sparse models (text and binary): parsing, camera models, undistortion, split, poses.
 
-Owns the reading of ``cameras``, ``images`` and ``points3D`` (``.txt`` or ``.bin``, byte layout
+Owns the reading (and the writing of text models, :func:`write_text_model`) of ``cameras``, ``images`` and ``points3D`` (``.txt`` or ``.bin``, byte layout
 exactly as COLMAP's ``src/colmap/scene/reconstruction_io.cc``), the conversion of COLMAP's
 camera models to a pinhole ``K`` plus OpenCV distortion coefficients, the undistortion of
 images and keypoints with OpenCV, the conversion of COLMAP's world-to-camera
@@ -374,6 +374,59 @@ def read_model(model_dir: str | Path) -> Model:
                 f"{model_dir}: image {image.name!r} uses missing camera {image.camera_id}"
             )
     return Model(cameras, images, points)
+
+
+def qvec_from_rotation(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion ``[4]`` (w, x, y, z, w >= 0) of a rotation ``[3, 3]``: the inverse of
+    :func:`sgl_jax.geometry.quaternion_to_rotation` (Shepperd's method, stable at any angle)."""
+    R = np.asarray(R, np.float64)
+    trace = np.trace(R)
+    # Branch on the largest of w^2, x^2, y^2, z^2 (up to scale) so no division is by ~0.
+    largest = int(np.argmax([trace, R[0, 0], R[1, 1], R[2, 2]]))
+    if largest == 0:
+        s = 2.0 * np.sqrt(1.0 + trace)
+        q = [s / 4, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
+    else:
+        i = largest - 1
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k])
+        q = np.zeros(4)
+        q[0] = (R[k, j] - R[j, k]) / s
+        q[1 + i] = s / 4
+        q[1 + j] = (R[j, i] + R[i, j]) / s
+        q[1 + k] = (R[k, i] + R[i, k]) / s
+    q = np.asarray(q, np.float64)
+    return q if q[0] >= 0 else -q
+
+
+def write_text_model(directory: str | Path, model: Model) -> None:
+    """Writes ``model`` as ``cameras.txt``, ``images.txt`` and ``points3D.txt`` in
+    ``directory`` (COLMAP's text format, read back by :func:`read_model`)."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    cameras = ["# CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]"]
+    for cam in model.cameras.values():
+        params = " ".join(repr(float(v)) for v in cam.params)
+        cameras.append(f"{cam.id} {cam.model} {cam.width} {cam.height} {params}")
+    images = ["# IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME", "#   POINTS2D[] as (X, Y, POINT3D_ID)"]
+    for im in model.images.values():
+        pose = " ".join(repr(float(v)) for v in (*im.qvec, *im.tvec))
+        images.append(f"{im.id} {pose} {im.camera_id} {im.name}")
+        images.append(
+            " ".join(
+                f"{x!r} {y!r} {i}"
+                for (x, y), i in zip(im.xys.tolist(), im.point3d_ids.tolist(), strict=True)
+            )
+        )
+    points = ["# POINT3D_ID X Y Z R G B ERROR TRACK[] as (IMAGE_ID, POINT2D_IDX)"]
+    pts = model.points
+    for row in range(len(pts.ids)):
+        xyz = " ".join(repr(float(v)) for v in pts.xyz[row])
+        rgb = " ".join(str(int(v)) for v in pts.rgb[row])
+        track = " ".join(f"{a} {b}" for a, b in pts.track(row).tolist())
+        points.append(f"{pts.ids[row]} {xyz} {rgb} {float(pts.error[row])!r} {track}")
+    for stem, lines in zip(MODEL_FILES, (cameras, images, points), strict=True):
+        (directory / f"{stem}.txt").write_text("\n".join(lines) + "\n")
 
 
 # ---------------------------------------------------------------- cameras and undistortion

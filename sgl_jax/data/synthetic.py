@@ -6,6 +6,11 @@ paths through the same space, with per-sequence lighting, per-frame exposure cha
 noise and motion blur. Depth is rendered in the 7-Scenes depth camera (focal 585 at 640x480,
 same centre and orientation as the colour camera), with sensor-like holes (0 at grazing
 angles, 65535 in random blobs), so the 7-Scenes loader's re-registration is exercised.
+
+The same frames can instead be written as a depth-free COLMAP project (``layout="colmap"``):
+the colour images, their poses and a simulated SfM reconstruction (:class:`SparseConfig`:
+surface points with noisy 2D observations in every frame that sees them, a few per patch,
+a fraction of badly triangulated outliers), as a depth-free scene to compare with the depth one.
 Everything is a pure function of the config and the seed.
 """
 
@@ -24,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sgl_jax.data import colmap
 from sgl_jax.data.seven_scenes import COLOR_FOCAL, DEPTH_FOCAL, SPLIT_FILES, camera_intrinsics
 from sgl_jax.geometry import PIXEL_CENTER_OFFSET
 from sgl_jax.progress import progress_bar
@@ -51,6 +57,26 @@ class SyntheticSceneConfig:
     exposure_path: float = 0.001  # shutter time as a fraction of a sequence (motion blur)
     exposure_variation: float = 0.2  # relative amplitude of the per-frame exposure drift
     jitter_m: float = 0.02  # amplitude of the hand-held position wobble
+
+
+@dataclasses.dataclass(frozen=True)
+class SparseConfig:
+    """The simulated SfM reconstruction of the COLMAP export (see :func:`sparse_model`).
+
+    Points are surface points at pixel centres of textured faces (texture-poor faces yield no
+    features), each observed in every frame that sees it unoccluded; each image keeps at most
+    ``max_per_patch`` observations per 8x8 patch and ``max_per_image`` in all, and points left
+    with fewer than two observations are dropped (nothing triangulates them).
+    """
+
+    seeds_per_frame: int = 40  # surface points drawn in each frame
+    max_per_image: int = 150  # observations kept per image (the issue's COLMAP test had 150)
+    max_per_patch: int = 2
+    pixel_noise_px: float = 0.5  # std of each observation's x and y
+    point_noise_m: float = 0.01  # std of each coordinate of a (good) point
+    outlier_fraction: float = 0.05  # points moved along their seed ray (bad triangulation)
+    outlier_range_m: tuple[float, float] = (0.1, 0.5)  # how far (uniform), either direction
+    visibility_tolerance: float = 0.02  # relative depth gap that counts as occluded
 
 
 PRESETS = {
@@ -531,39 +557,155 @@ def _frame_jobs(config: SyntheticSceneConfig, seed: int) -> list[dict]:
     return jobs
 
 
+def _frame_name(job: dict) -> str:
+    return f"seq-{job['sequence']:02d}/frame-{job['frame']:06d}"
+
+
+def sparse_model(
+    room: Room,
+    config: SyntheticSceneConfig,
+    poses: np.ndarray,
+    names: list[str],
+    sparse: SparseConfig,
+    rng: np.random.Generator,
+) -> colmap.Model:
+    """A COLMAP model of the colour frames: one PINHOLE camera, the frames' exact poses and
+    SfM-like points (see :class:`SparseConfig`); ``error`` is each point's mean reprojection
+    error (px) at its observations, as COLMAP reports it.
+
+    poses [N, 4, 4] camera-to-world of the frames named ``names`` (image ids 1..N).
+    """
+    width, height = config.width, config.height
+    K = camera_intrinsics((width, height), COLOR_FOCAL)
+    poor = {_CEILING_FACE} | {6 + 6 * b + k for b in _POOR_BOXES for k in range(6)}
+    depths, seeds = [], []
+    for pose in poses:
+        t, face, rays = cast_rays(room, K, pose, width, height)
+        depths.append(t)
+        rows, cols = np.nonzero(~np.isin(face, list(poor)))
+        pick = rng.choice(len(rows), size=min(sparse.seeds_per_frame, len(rows)), replace=False)
+        ray = rays[:, rows[pick], cols[pick]].T  # z-depth scaled: origin + t * ray
+        surface = pose[:3, 3] + t[rows[pick], cols[pick], None] * ray
+        # Bad triangulations slide along the seed frame's ray (depth is what SfM gets wrong).
+        bad = rng.random(len(pick)) < sparse.outlier_fraction
+        shift = rng.uniform(*sparse.outlier_range_m, len(pick)) * rng.choice([-1.0, 1.0], len(pick))
+        direction = ray / np.linalg.norm(ray, axis=1, keepdims=True)
+        seeds.append((surface, surface + np.where(bad, shift, 0.0)[:, None] * direction))
+    surface = np.concatenate([a for a, _ in seeds])
+    estimate = np.concatenate([b for _, b in seeds])
+    estimate = estimate + rng.normal(0.0, sparse.point_noise_m, estimate.shape)
+
+    observations = []  # per image: (point indices, pixels)
+    for pose, depth in zip(poses, depths, strict=True):
+        cam = (surface - pose[:3, 3]) @ pose[:3, :3]
+        z = np.maximum(cam[:, 2], 1e-9)
+        pixels = (cam @ K.T)[:, :2] / z[:, None]
+        pixels = pixels + rng.normal(0.0, sparse.pixel_noise_px, pixels.shape)
+        cell = np.floor(pixels).astype(np.int64)
+        inside = (cam[:, 2] > 0) & np.all((cell >= 0) & (cell < [width, height]), axis=1)
+        index = np.nonzero(inside)[0]
+        seen = depth[cell[index, 1], cell[index, 0]]
+        index = index[np.abs(seen - cam[index, 2]) <= sparse.visibility_tolerance * seen]
+        index = rng.permutation(index)
+        patch = (cell[index, 1] // 8) * (width // 8 + 1) + cell[index, 0] // 8
+        order = np.argsort(patch, kind="stable")
+        rank = np.empty(len(index), np.int64)  # position of each observation within its patch
+        rank[order] = np.arange(len(index)) - np.searchsorted(patch[order], patch[order])
+        index = index[rank < sparse.max_per_patch][: sparse.max_per_image]
+        observations.append((index, pixels[index]))
+
+    counts = np.bincount(np.concatenate([i for i, _ in observations]), minlength=len(surface))
+    kept = np.nonzero(counts >= 2)[0]
+    new_id = np.full(len(surface), colmap.INVALID_POINT3D_ID, np.int64)
+    new_id[kept] = np.arange(1, len(kept) + 1)
+    tracks = [[] for _ in kept]
+    row_of = np.full(len(surface), -1, np.int64)
+    row_of[kept] = np.arange(len(kept))
+    error_sum = np.zeros(len(kept))
+    images = {}
+    for image_id, (pose, name, (index, pixels)) in enumerate(
+        zip(poses, names, observations, strict=True), start=1
+    ):
+        R_wc = pose[:3, :3].T
+        t_wc = -R_wc @ pose[:3, 3]
+        ok = counts[index] >= 2
+        index, pixels = index[ok], pixels[ok]
+        cam = estimate[index] @ R_wc.T + t_wc
+        reprojected = (cam @ K.T)[:, :2] / cam[:, 2:]
+        np.add.at(error_sum, row_of[index], np.linalg.norm(reprojected - pixels, axis=1))
+        for point2d, point in enumerate(index):
+            tracks[row_of[point]].append((image_id, point2d))
+        images[image_id] = colmap.Image(
+            id=image_id,
+            qvec=colmap.qvec_from_rotation(R_wc),
+            tvec=t_wc,
+            camera_id=1,
+            name=f"{name}.png",
+            xys=pixels,
+            point3d_ids=new_id[index],
+        )
+    lengths = np.array([len(track) for track in tracks], np.int64)
+    points = colmap.Points3D(
+        ids=new_id[kept],
+        xyz=estimate[kept],
+        rgb=np.full((len(kept), 3), 128, np.uint8),
+        error=error_sum / np.maximum(lengths, 1),
+        tracks=np.array([o for track in tracks for o in track], np.int32).reshape(-1, 2),
+        track_offsets=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
+    )
+    camera = colmap.Camera(1, "PINHOLE", width, height, K[[0, 1, 0, 1], [0, 1, 2, 2]].copy())
+    return colmap.Model({1: camera}, images, points)
+
+
+LAYOUTS = ("7scenes", "colmap")
+
+
 def make_scene(
     out: str | Path,
     config: SyntheticSceneConfig | str = "small",
     seed: int = 0,
     workers: int = 2,
     progress: bool = True,
+    layout: str = "7scenes",
+    sparse: SparseConfig | None = None,
 ) -> dict:
-    """Writes the scene to ``out`` in the 7-Scenes layout; returns stats (frames, seconds).
+    """Writes the scene to ``out``; returns stats (frames, seconds[, points, observations]).
 
-    Layout: ``TrainSplit.txt`` / ``TestSplit.txt`` (``sequenceN``), ``seq-0N/frame-NNNNNN.
-    {color.png, depth.png, pose.txt}`` and ``scene.json`` (config and seed, informational).
+    ``layout="7scenes"``: ``TrainSplit.txt`` / ``TestSplit.txt`` (``sequenceN``),
+    ``seq-0N/frame-NNNNNN.{color.png, depth.png, pose.txt}``. ``layout="colmap"``: the same
+    colour frames as a depth-free COLMAP project, ``images/seq-0N/frame-NNNNNN.png``,
+    ``sparse/0/{cameras,images,points3D}.txt`` (:func:`sparse_model` with ``sparse``) and
+    ``test_list.txt`` (the test sequence). Both write ``scene.json`` (config and seed).
     """
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+    sparse = SparseConfig() if sparse is None else sparse
     config = PRESETS[config] if isinstance(config, str) else config
     out = Path(out)
     start = time.perf_counter()
     room = build_room(config, seed)
     jobs = _frame_jobs(config, seed)
+    images = out / "images" if layout == "colmap" else out
     sequences = {"train": [], "test": []}
     for job in jobs:
         if job["sequence"] not in sequences[job["split"]]:
             sequences[job["split"]].append(job["sequence"])
-        (out / f"seq-{job['sequence']:02d}").mkdir(parents=True, exist_ok=True)
-    for which, numbers in sequences.items():
-        (out / SPLIT_FILES[which]).write_text("".join(f"sequence{n}\n" for n in numbers))
+        (images / f"seq-{job['sequence']:02d}").mkdir(parents=True, exist_ok=True)
+    if layout == "7scenes":
+        for which, numbers in sequences.items():
+            (out / SPLIT_FILES[which]).write_text("".join(f"sequence{n}\n" for n in numbers))
 
     def write(job: dict) -> None:
         rng = np.random.default_rng([seed, 4, job["sequence"], job["frame"]])
         color, depth = render_frame(
             room, config, job["pose"], job["shutter_pose"], job["lights"], job["exposure"], rng
         )
-        stem = out / f"seq-{job['sequence']:02d}" / f"frame-{job['frame']:06d}"
-        if not cv2.imwrite(f"{stem}.color.png", cv2.cvtColor(color, cv2.COLOR_RGB2BGR)):
-            raise OSError(f"could not write {stem}.color.png")
+        stem = images / _frame_name(job)
+        path = f"{stem}.png" if layout == "colmap" else f"{stem}.color.png"
+        if not cv2.imwrite(path, cv2.cvtColor(color, cv2.COLOR_RGB2BGR)):
+            raise OSError(f"could not write {path}")
+        if layout == "colmap":
+            return
         if not cv2.imwrite(f"{stem}.depth.png", depth):
             raise OSError(f"could not write {stem}.depth.png")
         Path(f"{stem}.pose.txt").write_text(format_pose(job["pose"]))
@@ -579,8 +721,20 @@ def make_scene(
             unit="frame",
         ):
             future.result()
-    seconds = time.perf_counter() - start
     render_seconds = time.perf_counter() - render_start
-    meta = dict(seed=seed, config=dataclasses.asdict(config), frames=len(jobs))
+    meta = dict(seed=seed, config=dataclasses.asdict(config), frames=len(jobs), layout=layout)
+    stats = {}
+    if layout == "colmap":
+        names = [_frame_name(job) for job in jobs]
+        poses = np.stack([job["pose"] for job in jobs])
+        model = sparse_model(room, config, poses, names, sparse, np.random.default_rng([seed, 5]))
+        colmap.write_text_model(out / "sparse" / "0", model)
+        tests = [f"{_frame_name(job)}.png\n" for job in jobs if job["split"] == "test"]
+        (out / colmap.TEST_LIST_FILE).write_text("".join(tests))
+        meta["sparse"] = dataclasses.asdict(sparse)
+        stats = dict(points=len(model.points.ids), observations=len(model.points.tracks))
     (out / "scene.json").write_text(json.dumps(meta, indent=2) + "\n")
-    return dict(frames=len(jobs), seconds=seconds, frames_per_second=len(jobs) / render_seconds)
+    seconds = time.perf_counter() - start
+    return dict(
+        frames=len(jobs), seconds=seconds, frames_per_second=len(jobs) / render_seconds, **stats
+    )
