@@ -105,6 +105,11 @@ class LossConfig:
     pose_huber_px: float = 3.0  # Huber threshold of the differentiable pose refinement
     pose_damping: float = 1e-4  # LM damping lambda * diag(H) of the pose refinement
     ba_consistency_weight: float = 1.0  # weight (per metre) of the track-consistency term
+    # Depth-free frames with SfM points (issue 16, losses.sparse_coordinate_terms): patches
+    # holding a point learn its position, the others the reprojection loss.
+    sparse_targets: bool = False
+    sparse_weight: float = 1.0  # weight (per metre) of a point's distance against the px terms
+    sparse_switch_m: float = 0.0  # > 0: DSAC*'s rule, reprojection once within this of it
 
 
 @dataclasses.dataclass(frozen=True)

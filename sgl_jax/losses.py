@@ -209,7 +209,36 @@ def _reprojection_terms(coords, K, cam_to_world, config: LossConfig, anchor=None
     )
     pull = jnp.sum(jnp.abs(points_cam - fallback), axis=-1)
     per_patch = jnp.where(ok, soft_clamp(target_err, config.repro_soft_clamp_px), pull)
-    return jnp.mean(per_patch), errors, nearest, ok
+    return jnp.mean(per_patch), errors, nearest, ok, per_patch
+
+
+def sparse_coordinate_terms(
+    coords: Array,
+    coords_gt: Array,
+    valid: Array,
+    repro_per_patch: Array,
+    config: LossConfig = DEFAULT_CONFIG,
+) -> tuple[Array, Array, Array]:
+    """Mixed supervision of a depth-free image whose targets are its SfM points (issue 16).
+
+    A patch holding an observation (``valid``, the pipeline's sparse targets) pays
+    ``sparse_weight`` x the soft-clamped distance (m) to its nearest point; every other patch
+    keeps its reprojection cost ``repro_per_patch`` [h, w] (px, :func:`reprojection_loss`'s
+    per-patch term). With ``sparse_switch_m > 0`` (DSAC*'s rule) a patch already within that
+    distance of its point pays the reprojection cost instead. Shapes as in
+    :func:`nearest_target_error`.
+
+    Returns:
+        (loss [] mean over all patches, err [h, w] distance to the nearest point, has_target
+        [h, w] bool).
+    """
+    chex.assert_equal_shape_prefix([coords, coords_gt, valid, repro_per_patch], 2)
+    err, has_target = nearest_target_error(coords, coords_gt, valid)
+    use_point = has_target
+    if config.sparse_switch_m > 0:
+        use_point = has_target & (jax.lax.stop_gradient(err) > config.sparse_switch_m)
+    point_cost = config.sparse_weight * soft_clamp(err, config.coord_clamp_m)
+    return jnp.mean(jnp.where(use_point, point_cost, repro_per_patch)), err, has_target
 
 
 def _confidence_terms(conf, errors, config: LossConfig):
@@ -280,13 +309,18 @@ def batch_confidence_loss(
 def _stage1_image(coords, conf, coords_gt, valid, K, cam_to_world, has_depth, config):
     anchor = anchor_channels(config.coord_target, conf)
     coord_loss, coord_err, has_target = _coordinate_terms(coords, coords_gt, valid, config, anchor)
-    repro_loss, errors, nearest, repro_ok = _reprojection_terms(
+    repro_loss, errors, nearest, repro_ok, repro_patch = _reprojection_terms(
         coords, K, cam_to_world, config, anchor
     )
     conf_loss = _confidence_terms(conf, errors, config)
     keypoint_err = _take_channel(errors, jnp.argmax(conf, axis=-1))
     use_depth = jnp.logical_and(has_depth, config.use_depth)
-    scene_loss = jnp.where(use_depth, coord_loss, repro_loss)
+    depth_free_loss = repro_loss
+    if config.sparse_targets:  # frames without depth learn from their SfM points (issue 16)
+        depth_free_loss, _, _ = sparse_coordinate_terms(
+            coords, coords_gt, valid, repro_patch, config
+        )
+    scene_loss = jnp.where(use_depth, coord_loss, depth_free_loss)
     return {
         "loss": scene_loss + config.confidence_weight * conf_loss,
         "coord_loss": coord_loss,
@@ -297,7 +331,7 @@ def _stage1_image(coords, conf, coords_gt, valid, K, cam_to_world, has_depth, co
         if anchor is None
         else nearest_target_error(coords, coords_gt, valid)[0],
         "coord_target_err": coord_err,
-        "coord_mask": jnp.logical_and(has_target, has_depth),
+        "coord_mask": jnp.logical_and(has_target, has_depth | config.sparse_targets),
         "repro_inlier": nearest < config.metric_inlier_px,
         "repro_valid": repro_ok,
         "keypoint_px": keypoint_err,

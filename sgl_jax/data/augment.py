@@ -113,6 +113,23 @@ def warp_depth(depth: np.ndarray, warp: Warp) -> np.ndarray:
     )
 
 
+def warp_pixels(
+    pixels: np.ndarray,
+    K: np.ndarray,
+    cam_to_world: np.ndarray,
+    new_K: np.ndarray,
+    new_cam_to_world: np.ndarray,
+) -> np.ndarray:
+    """Pixels [M, 2] (x, y) moved from camera (K, cam_to_world) to the augmented camera of the
+    same centre (new_K, new_cam_to_world): ``p' = K' R'^T R K^-1 p``, the affine of
+    :func:`sample_warp` (the rotation is about the optical axis, so z stays 1)."""
+    rotation = np.asarray(new_cam_to_world)[:3, :3].T @ np.asarray(cam_to_world)[:3, :3]
+    H = np.asarray(new_K, np.float64) @ rotation @ np.linalg.inv(np.asarray(K, np.float64))
+    points = np.asarray(pixels, np.float64).reshape(-1, 2)
+    moved = points @ H[:2, :2].T + H[:2, 2]
+    return moved.astype(np.float32)
+
+
 def jitter_colors(image: np.ndarray, rng: np.random.Generator, config: DataConfig) -> np.ndarray:
     """Brightness, contrast and saturation jitter of [H, W, 3] uint8 (factors 1 +- aug_*)."""
     brightness, contrast, saturation = (

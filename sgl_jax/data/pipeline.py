@@ -22,7 +22,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from sgl_jax.config import DataConfig
-from sgl_jax.data.augment import augment_frame, output_size
+from sgl_jax.data.augment import augment_frame, output_size, warp_pixels
 from sgl_jax.data.records import LOG, DataError, Frame, FrameList
 from sgl_jax.data.targets import patch_targets, sparse_depth
 
@@ -111,21 +111,16 @@ def frame_example(
     ``rng=None``: no augmentation, only the resize/crop to the configured size.
     """
     size = (frame.image.shape[1], frame.image.shape[0])
-    if frame.depth is not None:
-        depth = frame.depth
-    elif frame.sparse_points is not None and len(frame.sparse_points):
-        depth = sparse_depth(frame.sparse_pixels, frame.sparse_points, frame.cam_to_world, size)
-    else:
-        depth = np.zeros(size[::-1], np.float32)
+    depth = frame.depth if frame.depth is not None else np.zeros(size[::-1], np.float32)
+    out_size = output_size(config, patch_size)
     image, depth, K, pose = augment_frame(
-        frame.image,
-        depth,
-        frame.K,
-        frame.cam_to_world,
-        output_size(config, patch_size),
-        config,
-        rng,
+        frame.image, depth, frame.K, frame.cam_to_world, out_size, config, rng
     )
+    if frame.depth is None and frame.sparse_points is not None and len(frame.sparse_points):
+        # SfM observations are moved with the camera change and splatted afterwards: a nearest
+        # warp of their splatted depth map would drop most of them whenever it shrinks.
+        pixels = warp_pixels(frame.sparse_pixels, frame.K, frame.cam_to_world, K, pose)
+        depth = sparse_depth(pixels, frame.sparse_points, pose, out_size)
     coords, valid = patch_targets(depth, K, pose, patch_size)
     return dict(
         image=image,

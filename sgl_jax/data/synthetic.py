@@ -658,6 +658,7 @@ def sparse_model(
 
 
 LAYOUTS = ("7scenes", "colmap")
+META_FILE = "scene.json"  # what make_scene wrote (config, seed); marks a synthetic scene
 
 
 def make_scene(
@@ -733,7 +734,7 @@ def make_scene(
         (out / colmap.TEST_LIST_FILE).write_text("".join(tests))
         meta["sparse"] = dataclasses.asdict(sparse)
         stats = dict(points=len(model.points.ids), observations=len(model.points.tracks))
-    (out / "scene.json").write_text(json.dumps(meta, indent=2) + "\n")
+    (out / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
     seconds = time.perf_counter() - start
     return dict(
         frames=len(jobs), seconds=seconds, frames_per_second=len(jobs) / render_seconds, **stats
