@@ -1,6 +1,7 @@
 """COLMAP sparse models (text and binary): parsing, camera models, undistortion, split, poses.
 
-Owns the reading (and the writing of text models, :func:`write_text_model`) of ``cameras``, ``images`` and ``points3D`` (``.txt`` or ``.bin``, byte layout
+Owns the reading (and the writing of text models, :func:`write_text_model`) of ``cameras``,
+``images`` and ``points3D`` (``.txt`` or ``.bin``, byte layout
 exactly as COLMAP's ``src/colmap/scene/reconstruction_io.cc``), the conversion of COLMAP's
 camera models to a pinhole ``K`` plus OpenCV distortion coefficients, the undistortion of
 images and keypoints with OpenCV, the conversion of COLMAP's world-to-camera
@@ -399,6 +400,42 @@ def qvec_from_rotation(R: np.ndarray) -> np.ndarray:
     return q if q[0] >= 0 else -q
 
 
+def filter_points(
+    model: Model, max_error_px: float | None = None, min_track: int | None = None
+) -> Model:
+    """``model`` without the 3D points whose mean reprojection error exceeds ``max_error_px``
+    or whose track is shorter than ``min_track`` (COLMAP's ``point_filtering``); the images'
+    observations of dropped points become untriangulated (POINT3D_ID -1)."""
+    points = model.points
+    lengths = np.diff(points.track_offsets)
+    keep = np.ones(len(points.ids), bool)
+    if max_error_px is not None:
+        keep &= points.error <= max_error_px
+    if min_track is not None:
+        keep &= lengths >= min_track
+    rows = np.nonzero(keep)[0]
+    tracks = [points.track(row) for row in rows]
+    kept = Points3D(
+        ids=points.ids[rows],
+        xyz=points.xyz[rows],
+        rgb=points.rgb[rows],
+        error=points.error[rows],
+        tracks=np.concatenate(tracks) if tracks else np.zeros((0, 2), np.int32),
+        track_offsets=np.concatenate([[0], np.cumsum(lengths[rows])]).astype(np.int64),
+    )
+    dropped = set(points.ids[~keep].tolist())
+    images = {
+        image_id: dataclasses.replace(
+            image,
+            point3d_ids=np.where(
+                np.isin(image.point3d_ids, list(dropped)), INVALID_POINT3D_ID, image.point3d_ids
+            ),
+        )
+        for image_id, image in model.images.items()
+    }
+    return Model(model.cameras, images, kept)
+
+
 def write_text_model(directory: str | Path, model: Model) -> None:
     """Writes ``model`` as ``cameras.txt``, ``images.txt`` and ``points3D.txt`` in
     ``directory`` (COLMAP's text format, read back by :func:`read_model`)."""
@@ -408,7 +445,10 @@ def write_text_model(directory: str | Path, model: Model) -> None:
     for cam in model.cameras.values():
         params = " ".join(repr(float(v)) for v in cam.params)
         cameras.append(f"{cam.id} {cam.model} {cam.width} {cam.height} {params}")
-    images = ["# IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME", "#   POINTS2D[] as (X, Y, POINT3D_ID)"]
+    images = [
+        "# IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME",
+        "#   POINTS2D[] as (X, Y, POINT3D_ID)",
+    ]
     for im in model.images.values():
         pose = " ".join(repr(float(v)) for v in (*im.qvec, *im.tvec))
         images.append(f"{im.id} {pose} {im.camera_id} {im.name}")
