@@ -10,7 +10,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from test_data_fixtures import write_cambridge
-from test_losses import CFG, H, W, _camera, _mixed_prediction, _pixel_centres_np, _project_np
+from test_losses import (
+    CFG,
+    H,
+    W,
+    _batch,
+    _camera,
+    _mixed_prediction,
+    _pixel_centres_np,
+    _project_np,
+)
 
 from sgl_jax import losses, train
 from sgl_jax.config import DataConfig, load_preset, override
@@ -50,10 +59,8 @@ def _numpy_sparse_loss(coords, coords_gt, valid, K, R, t, cfg):
     return total / (H * W)
 
 
-def _sparse_image(rng):
-    """A prediction, 1-2 SfM points in about half the patches (0.05-1 m off), the camera."""
-    K, R, t, c2w = _camera(rng)
-    coords = _mixed_prediction(rng, K, R, t)
+def _sparse_targets(rng, coords):
+    """1-2 SfM points in about half the patches of ``coords`` [H, W, 3], 0.05-1 m off."""
     coords_gt = np.zeros((H, W, 64, 3))
     valid = np.zeros((H, W, 64), bool)
     for v in range(H):
@@ -65,7 +72,14 @@ def _sparse_image(rng):
                     coords_gt[v, u, k] = coords[v, u] + offset
                     valid[v, u, k] = True
     coords_gt[~valid] = np.nan  # invalid targets may hold anything
-    return coords, coords_gt, valid, (K, R, t, c2w)
+    return coords_gt, valid
+
+
+def _sparse_image(rng):
+    """A prediction (near, far off and behind the camera), its SfM points, the camera."""
+    K, R, t, c2w = _camera(rng)
+    coords = _mixed_prediction(rng, K, R, t)
+    return (coords, *_sparse_targets(rng, coords), (K, R, t, c2w))
 
 
 def _repro_patch(coords, K, c2w, cfg):
@@ -120,21 +134,12 @@ def test_sparse_loss_gradient_pulls_each_patch_towards_its_point():
 
 def test_stage1_loss_uses_sparse_targets_only_without_depth_and_vmaps():
     rng = np.random.default_rng(13)
-    images = [_sparse_image(rng) for _ in range(2)]
-    K, R, t, c2w = images[0][3]
-    coords = np.stack([images[0][0], images[1][0]])
-    coords_gt = np.stack([images[0][1], images[1][1]])
-    valid = np.stack([images[0][2], images[1][2]])
-    # Image 1 uses image 0's camera too, so one K / pose per batch entry.
-    coords[1] = _mixed_prediction(rng, K, R, t)
-    conf = rng.random((2, H, W, 64))
-    batch = {
-        "K": np.stack([K, K]).astype(np.float32),
-        "cam_to_world": np.stack([c2w, c2w]).astype(np.float32),
-        "coords": coords_gt.astype(np.float32),
-        "valid": valid,
-        "has_depth": np.array([False, True]),
-    }
+    coords, conf, batch, (K, R, t) = _batch(rng)  # image 0 without depth, image 1 with
+    c2w = batch["cam_to_world"][0].astype(np.float64)
+    targets = [_sparse_targets(rng, coords[i]) for i in range(2)]
+    coords_gt = np.stack([g for g, _ in targets])
+    valid = np.stack([v for _, v in targets])
+    batch = dict(batch, coords=coords_gt.astype(np.float32), valid=valid)
     pred = (jnp.float32(coords), jnp.float32(conf))
     stage1 = jax.jit(losses.stage1_loss, static_argnums=2)
     loss_on, metrics_on = stage1(pred, batch, SPARSE)
@@ -144,18 +149,16 @@ def test_stage1_loss_uses_sparse_targets_only_without_depth_and_vmaps():
     # Only image 0's scene term changes (the depth image 1 keeps its coordinate loss).
     np.testing.assert_allclose(loss_on - loss_off, 0.5 * (sparse0 - repro0), rtol=1e-4, atol=1e-6)
     # With sparse targets the coordinate-error metrics cover image 0's points as well.
-    err = [
-        np.asarray(losses.nearest_target_error(*map(jnp.float32, a[:2]), a[2])[0])
-        for a in (
-            (coords[0], coords_gt[0], valid[0]),
-            (coords[1], coords_gt[1], valid[1]),
-        )
-    ]
-    mask_on = np.concatenate([valid[0].any(-1).ravel(), valid[1].any(-1).ravel()])
-    all_err = np.concatenate([e.ravel() for e in err])
-    np.testing.assert_allclose(
-        metrics_on["coord_err_cm_mean"], 100 * all_err[mask_on].mean(), rtol=1e-5
+    err = np.stack(
+        [
+            losses.nearest_target_error(
+                jnp.float32(coords[i]), jnp.float32(coords_gt[i]), valid[i]
+            )[0]
+            for i in range(2)
+        ]
     )
+    expected = 100 * err[valid.any(-1)].mean()
+    np.testing.assert_allclose(metrics_on["coord_err_cm_mean"], expected, rtol=1e-5)
     # vmap over images agrees with one image at a time.
     K32, c2w32 = jnp.float32(K), jnp.float32(c2w)
     repro = jax.vmap(lambda c: _repro_patch(c, K32, c2w32, SPARSE))(pred[0])
