@@ -22,6 +22,7 @@ from test_losses import (
 )
 
 from sgl_jax import losses, train
+from sgl_jax.cli import train as train_cli
 from sgl_jax.config import DataConfig, load_preset, override
 from sgl_jax.data import augment, open_scene, pipeline
 from sgl_jax.data.records import Frame
@@ -255,7 +256,7 @@ def test_cambridge_preset_trains_from_the_nvm_points(cambridge, tmp_path):
     assert load_preset("cambridge", "paper").loss.sparse_targets
     config = _tiny_cambridge_config()
     scene = open_scene("KingsCollege", cambridge, config=config.data)
-    assert train.dataset_of("KingsCollege", scene) == "cambridge"
+    assert train_cli.dataset_of("KingsCollege", scene) == "cambridge"
     frames = scene.split("train")
     batch = pipeline.make_batch(frames, config.data, 2, seed=0, step=0, augment=False)
     cells = [{tuple(p) for p in np.floor(frames[i].sparse_pixels).astype(int)} for i in (0, 1)]

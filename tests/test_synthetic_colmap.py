@@ -10,7 +10,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 from test_colmap import write_model
 
-from sgl_jax import geometry, train
+from sgl_jax import geometry
+from sgl_jax.cli import train as train_cli
 from sgl_jax.data import colmap, open_scene, synthetic
 
 TINY = synthetic.SyntheticSceneConfig(
@@ -78,7 +79,7 @@ def test_colmap_export_holds_the_same_frames_without_depth(scenes):
     depth, sfm = open_scene(str(root / "depth")), open_scene(str(root / "sfm"))
     assert sfm.layout == "colmap" and not sfm.split("train").has_depth
     assert not (root / "sfm" / "TrainSplit.txt").exists()
-    assert train.dataset_of("sfm", sfm) == "synthetic" == train.dataset_of("depth", depth)
+    assert train_cli.dataset_of("sfm", sfm) == "synthetic" == train_cli.dataset_of("depth", depth)
     for which in ("train", "test"):
         a, b = depth.split(which), sfm.split(which)
         assert a.names == b.names and len(b) == (6 if which == "train" else 3)
