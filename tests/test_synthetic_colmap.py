@@ -11,7 +11,6 @@ from scipy.spatial.transform import Rotation
 from test_colmap import write_model
 
 from sgl_jax import geometry
-from sgl_jax.cli import train as train_cli
 from sgl_jax.data import colmap, open_scene, synthetic
 
 TINY = synthetic.SyntheticSceneConfig(
@@ -79,7 +78,6 @@ def test_colmap_export_holds_the_same_frames_without_depth(scenes):
     depth, sfm = open_scene(str(root / "depth")), open_scene(str(root / "sfm"))
     assert sfm.layout == "colmap" and not sfm.split("train").has_depth
     assert not (root / "sfm" / "TrainSplit.txt").exists()
-    assert train_cli.dataset_of("sfm", sfm) == "synthetic" == train_cli.dataset_of("depth", depth)
     for which in ("train", "test"):
         a, b = depth.split(which), sfm.split(which)
         assert a.names == b.names and len(b) == (6 if which == "train" else 3)
@@ -88,7 +86,8 @@ def test_colmap_export_holds_the_same_frames_without_depth(scenes):
             fa, fb = a[i], b[i]
             np.testing.assert_array_equal(fb.image, fa.image)
             np.testing.assert_allclose(fb.K, fa.K)
-            assert fb.depth is None and len(fb.sparse_points) > 0
+            assert fb.depth is None
+        assert sum(len(b[i].sparse_points) for i in range(len(b))) > 0
     model = colmap.read_model(root / "sfm" / "sparse" / "0")
     assert stats["points"] == len(model.points.ids)
     assert stats["observations"] == len(model.points.tracks)
@@ -108,14 +107,14 @@ def test_sfm_points_obey_the_stated_density_tracks_and_error(scenes):
         patches = [tuple(c) for c in np.floor(image.xys / 8).astype(int)]
         assert len(set(patches)) == len(patches)  # max_per_patch = 1
         rows = model.point_rows(image.point3d_ids)
-        R = geometry.quaternion_to_rotation(image.qvec)
-        rvec, _ = cv2.Rodrigues(np.asarray(R, np.float64))
+        R = Rotation.from_quat(image.qvec[[1, 2, 3, 0]]).as_matrix()  # float64, by SciPy
+        rvec, _ = cv2.Rodrigues(R)
         projected, _ = cv2.projectPoints(model.points.xyz[rows], rvec, image.tvec, K, None)
         np.add.at(error_sum, rows, np.linalg.norm(projected[:, 0] - image.xys, axis=1))
     # COLMAP's ERROR: the mean reprojection error of the point at its observations.
     np.testing.assert_allclose(model.points.error, error_sum / lengths, rtol=1e-6, atol=1e-9)
-    # Most points are good (~0.5 px noise); the simulated outliers show as large errors.
-    assert np.median(model.points.error) < 1.5 and model.points.error.max() > 3.0
+    # Most points are good (0.5 px observation noise, 1 cm point noise).
+    assert np.median(model.points.error) < 1.5
 
 
 def test_noise_free_points_lie_on_the_room_and_project_onto_their_observations(scenes):

@@ -64,8 +64,7 @@ def dataset_of(name: str, scene: Any) -> str:
     """The preset family of a scene: by name for the known scenes, else by its layout.
 
     DSAC*/ACE and COLMAP scenes take the 7-Scenes preset when their training frames carry
-    dense depth (an RGB-D capture) and the Cambridge one otherwise (SfM points only). A scene
-    written by ``bin/make-scene`` (its ``scene.json``), in either format, is the synthetic room.
+    dense depth (an RGB-D capture) and the Cambridge one otherwise (SfM points only).
     """
     if name == SYNTHETIC_SCENE:
         return "synthetic"
@@ -73,8 +72,6 @@ def dataset_of(name: str, scene: Any) -> str:
         return "7scenes"
     if name in CAMBRIDGE:
         return "cambridge"
-    if (Path(scene.root) / synthetic.META_FILE).is_file():
-        return "synthetic"
     if scene.layout in ("dsac", "colmap"):
         return "7scenes" if scene.split("train").has_depth else "cambridge"
     return scene.layout

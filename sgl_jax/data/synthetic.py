@@ -658,7 +658,7 @@ def sparse_model(
 
 
 LAYOUTS = ("7scenes", "colmap")
-META_FILE = "scene.json"  # what make_scene wrote (config, seed); marks a synthetic scene
+META_FILE = "scene.json"  # what make_scene wrote (config, seed), informational
 
 
 def make_scene(
