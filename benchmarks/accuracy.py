@@ -159,6 +159,7 @@ def table() -> str:
         "|---|---|---:|---|---|---|---|---|---|",
     ]
     rows = [json.loads(p.read_text()) for p in sorted(RESULTS.glob("*.json"))]
+    rows = [r for r in rows if "sweep" in r]  # other scripts' results share the folder
     for r in sorted(rows, key=lambda r: r["date"]):
         s1, test = r["stage1_end"], r["test"]
         best = min(r["sweep"], key=lambda x: _or_inf(x["median_translation_cm"]))
