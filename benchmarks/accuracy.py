@@ -16,29 +16,17 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import platform
 import shlex
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+from benchmarks import timing
 from sgl_jax.runtime import configure_xla_for_cpu
 
 RESULTS = Path(__file__).parent / "results" / "accuracy"
 SWEEP = (0.0, 0.2, 0.4, 0.6, 0.7, 0.8, 0.9)
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                flags = Path("/proc/cpuinfo").read_text()
-                kind = "AVX-512/AMX" if "amx_tile" in flags else "no AMX"
-                return f"{line.split(':', 1)[1].strip()} ({kind})"
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def _commit() -> str:
@@ -114,7 +102,7 @@ def run(args: argparse.Namespace) -> dict:
         "command": "python -m benchmarks.accuracy " + shlex.join(sys.argv[1:]),
         "commit": _commit(),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-        "cpu": _cpu_model(),
+        "cpu": {k: v for k, v in timing.cpu_info().items() if k != "flags"},
         "scene": args.scene,
         "overrides": overrides,
         "steps": [config.train.stage1_steps, config.train.stage2_steps],

@@ -82,7 +82,8 @@ class CachedFrames:
         return getattr(self._frames, name)
 
     def __getitem__(self, index: int) -> Frame:
-        index = int(index) % len(self) if -len(self) <= index < len(self) else index
+        if -len(self) <= index < len(self):
+            index = int(index) % len(self)  # -1 and len - 1 are one cache entry
         with self._lock:
             frame = self._cache.get(index)
         if frame is not None:
