@@ -40,6 +40,10 @@ class ModelConfig:
     brelu_leak: float = 0.01  # BReLU-1 gradient slope outside [0, 1) (forward still clips)
     conf_init_bias: float = 0.5  # bias of the last refinement conv: initial Conf ~ 0.5
     coord_init_scale: float = 0.01  # final coord conv starts at this x LeCun std
+    # False (the paper): one point per patch, Coord [h, w, 3]. True: the coordinate head
+    # predicts a point for each of the patch's 64 pixels and Coord is the one at Fine_uv, so
+    # the 2D-3D pair agrees by construction (docs/DESIGN.md, "Pixel points").
+    pixel_points: bool = False
 
     def __post_init__(self) -> None:
         if self.patch_size != PAPER_PATCH_SIZE:

@@ -339,14 +339,68 @@ def _stage1_image(coords, conf, coords_gt, valid, K, cam_to_world, has_depth, co
     }
 
 
+def _pixel_point_terms(points, coords_gt, valid, K, cam_to_world, config: LossConfig):
+    """Per-pixel losses of pixel points ``[h, w, 64, 3]``: each point is trained as the scene
+    point of its own pixel (depth), to reproject onto it (depth-free) and rates it (conf)."""
+    targets = jnp.where(valid[..., None], coords_gt, 0.0)
+    err = safe_norm(points - targets)  # [h, w, 64]
+    coord_loss = masked_mean(soft_clamp(err, config.coord_clamp_m), valid)
+    R, t = geometry.world_to_cam_from_matrix(jnp.asarray(cam_to_world, points.dtype))
+    points_cam = geometry.transform(R, t, points)
+    h, w = points.shape[:2]
+    centers = geometry.patch_pixel_centers(h, w, PAPER_PATCH_SIZE).astype(points.dtype)
+    own_pixel_err = safe_norm(geometry.project(K, points_cam) - centers)  # [h, w, 64]
+    depth = points_cam[..., 2]
+    ok = (
+        (depth >= config.min_depth_m)
+        & (depth <= config.max_depth_m)
+        & (own_pixel_err < config.repro_clamp_px)
+    )
+    fallback = geometry.backproject(
+        jnp.asarray(K, points.dtype), centers, jnp.full((h, w, 64), config.target_depth_m)
+    )
+    pull = jnp.sum(jnp.abs(points_cam - fallback), axis=-1)
+    repro_pixel = jnp.where(ok, soft_clamp(own_pixel_err, config.repro_soft_clamp_px), pull)
+    depth_free = jnp.mean(repro_pixel)
+    if config.sparse_targets:  # SfM observations are targets of the pixel they fall on
+        use_point = valid
+        if config.sparse_switch_m > 0:
+            use_point = valid & (jax.lax.stop_gradient(err) > config.sparse_switch_m)
+        point_cost = config.sparse_weight * soft_clamp(err, config.coord_clamp_m)
+        depth_free = jnp.mean(jnp.where(use_point, point_cost, repro_pixel))
+    return coord_loss, jnp.mean(repro_pixel), depth_free, own_pixel_err
+
+
+def _stage1_pixel_image(points, conf, coords_gt, valid, K, cam_to_world, has_depth, config):
+    """:func:`_stage1_image` for pixel points ``[h, w, 64, 3]``: the metrics are those of the
+    point at Fine_uv, the losses cover every pixel's point."""
+    choice = jnp.argmax(jax.lax.stop_gradient(conf), axis=-1)
+    chosen = jnp.take_along_axis(points, choice[..., None, None], axis=-2)[..., 0, :]
+    terms = _stage1_image(chosen, conf, coords_gt, valid, K, cam_to_world, has_depth, config)
+    coord_loss, repro_loss, depth_free, own_pixel_err = _pixel_point_terms(
+        points, coords_gt, valid, K, cam_to_world, config
+    )
+    conf_loss = _confidence_terms(conf, own_pixel_err, config)
+    scene_loss = jnp.where(terms["use_depth"], coord_loss, depth_free)
+    return {
+        **terms,
+        "loss": scene_loss + config.confidence_weight * conf_loss,
+        "coord_loss": coord_loss,
+        "repro_loss": repro_loss,
+        "conf_loss": conf_loss,
+    }
+
+
 def stage1_loss(
     pred: Any, batch: Mapping[str, Array], config: LossConfig = DEFAULT_CONFIG
 ) -> tuple[Array, dict[str, Array]]:
     """The stage-1 training loss and logging metrics of a batch.
 
     Args:
-        pred: ``(coords [B, h, w, 3], conf [B, h, w, 64])`` as returned by ``model.apply``
-            (a mapping with keys "coords" and "conf" is accepted too).
+        pred: ``(coords, conf [B, h, w, 64])`` with coords ``[B, h, w, 3]`` as returned by
+            ``model.apply``, or all points ``[B, h, w, P, 3]`` as ``model.apply_pixel_points``
+            returns them (P = 1: the same as ``[B, h, w, 3]``; P = 64: pixel points, each
+            trained for its own pixel); a mapping with keys "coords" and "conf" works too.
         batch: the pipeline's dict; uses "K" [B, 3, 3], "cam_to_world" [B, 4, 4],
             "coords" [B, h, w, 64, 3], "valid" [B, h, w, 64], "has_depth" [B] bool.
         config: the LossConfig.
@@ -365,12 +419,18 @@ def stage1_loss(
         coords, conf = pred["coords"], pred["conf"]
     else:
         coords, conf = pred
-    chex.assert_rank([coords, conf], 4)
+    image_terms = _stage1_image
+    if coords.ndim == 5 and coords.shape[-2] == 1:
+        coords = coords[..., 0, :]
+    elif coords.ndim == 5:
+        chex.assert_axis_dimension(coords, 3, PAPER_PATCH_SIZE * PAPER_PATCH_SIZE)
+        image_terms = _stage1_pixel_image
+    chex.assert_rank(conf, 4)
     chex.assert_equal_shape_prefix([coords, conf, batch["coords"], batch["valid"]], 3)
     chex.assert_shape(batch["K"], (coords.shape[0], 3, 3))
     chex.assert_shape(batch["cam_to_world"], (coords.shape[0], 4, 4))
     dtype = coords.dtype
-    terms = jax.vmap(lambda *a: _stage1_image(*a, config))(
+    terms = jax.vmap(lambda *a: image_terms(*a, config))(
         coords,
         conf,
         jnp.asarray(batch["coords"], dtype),

@@ -288,8 +288,9 @@ class _TransformerLayer(nn.Module):
 
 
 class SGLNet(nn.Module):
-    """The SGL network; ``__call__(x [B, H, W, 3] normalised) -> (offsets [B, h, w, 3],
-    conf [B, h, w, 64])``, both float32. Offsets are relative to the scene centre."""
+    """The SGL network; ``__call__(x [B, H, W, 3] normalised) -> (offsets [B, h, w, P, 3],
+    conf [B, h, w, 64])``, both float32, P = 64 with ``pixel_points`` (one point per pixel of
+    the patch) else 1. Offsets are relative to the scene centre."""
 
     config: ModelConfig
 
@@ -338,7 +339,9 @@ class SGLNet(nn.Module):
         coord_init = nn.initializers.variance_scaling(
             cfg.coord_init_scale**2, "fan_in", "truncated_normal"
         )
-        offsets = conv(COORD_CHANNELS, 3, relu=False, kernel_init=coord_init)(f)
+        points = CONF_CHANNELS if cfg.pixel_points else 1
+        offsets = conv(points * COORD_CHANNELS, 3, relu=False, kernel_init=coord_init)(f)
+        offsets = offsets.reshape(*offsets.shape[:-1], points, COORD_CHANNELS)
         return offsets.astype(jnp.float32), conf
 
     def _spatial_block(self, r, conv, features, dtype):
@@ -401,10 +404,13 @@ def init_params(
     )
 
 
-def apply(params: SGLParams, images: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Coord ``[B, h, w, 3]`` (world metres) and Conf ``[B, h, w, 64]`` in [0, 1), float32.
+def apply_pixel_points(params: SGLParams, images: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Every predicted point ``[B, h, w, P, 3]`` (world metres) and Conf ``[B, h, w, 64]``.
 
-    ``images``: ``[B, H, W, 3]`` uint8 or float in [0, 255]; H and W multiples of 8.
+    ``P`` is 64 (the point of each pixel of the patch, channel order as Conf's) with
+    ``ModelConfig.pixel_points``, else 1 (the paper's one point per patch). ``images``:
+    ``[B, H, W, 3]`` uint8 or float in [0, 255]; H and W multiples of 8. Training uses this
+    form; everything that pairs points with keypoints uses :func:`apply`.
     """
     patch = params.config.patch_size
     chex.assert_rank(images, 4)
@@ -418,6 +424,22 @@ def apply(params: SGLParams, images: jax.Array) -> tuple[jax.Array, jax.Array]:
         params.variables, normalize_images(images, params.config)
     )
     return offsets + params.scene_center, conf
+
+
+def point_at_keypoint(points: jax.Array, conf: jax.Array) -> jax.Array:
+    """Coord ``[..., 3]``: of points ``[..., P, 3]`` the one at Fine_uv (Conf's argmax over
+    ``conf [..., 64]``) when P = 64, the only one when P = 1. The choice is constant."""
+    if points.shape[-2] == 1:
+        return points[..., 0, :]
+    choice = jnp.argmax(jax.lax.stop_gradient(conf), axis=-1)
+    return jnp.take_along_axis(points, choice[..., None, None], axis=-2)[..., 0, :]
+
+
+def apply(params: SGLParams, images: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Coord ``[B, h, w, 3]`` (world metres; the point at Fine_uv) and Conf ``[B, h, w, 64]``
+    in [0, 1), float32. ``images`` as in :func:`apply_pixel_points`."""
+    points, conf = apply_pixel_points(params, images)
+    return point_at_keypoint(points, conf), conf
 
 
 def param_count(params: SGLParams) -> int:

@@ -127,7 +127,7 @@ def _apply_gradients(
 
 
 def _stage1_loss(variables: dict, params: model.SGLParams, batch: dict, config: Config):
-    pred = model.apply(params.replace(variables=variables), batch["image"])
+    pred = model.apply_pixel_points(params.replace(variables=variables), batch["image"])
     return losses.stage1_loss(pred, batch, config.loss)
 
 
@@ -215,7 +215,10 @@ def _callback_initial_poses(points, kps, K, config: Config) -> InitialPoses:
 def _stage2_loss(variables, params, batch, init, config: Config):
     """L_all over the bundles of the batch + the stage-1 regulariser on all bundle images."""
     B, n = batch["image"].shape[:2]
-    coords, conf = model.apply(params.replace(variables=variables), _flat_images(batch))
+    all_points, conf = model.apply_pixel_points(
+        params.replace(variables=variables), _flat_images(batch)
+    )
+    coords = model.point_at_keypoint(all_points, conf)
     h, w = coords.shape[1:3]
     kps = _select(conf, config)
     points = coords.reshape(B * n, h * w, 3)
@@ -255,7 +258,7 @@ def _stage2_loss(variables, params, batch, init, config: Config):
         posed,
     )
     flat = {k: batch[k].reshape(B * n, *batch[k].shape[2:]) for k in _STAGE1_KEYS}
-    reg, reg_metrics = losses.stage1_loss((coords, conf), flat, config.loss)
+    reg, reg_metrics = losses.stage1_loss((all_points, conf), flat, config.loss)
     loss = jnp.mean(l_all) + config.train.stage2_regularizer_weight * reg
     metrics = {k: jnp.mean(v) for k, v in ba_metrics.items()}
     metrics.update(

@@ -580,3 +580,70 @@ def test_bundle_loss_through_the_differentiable_pose_has_finite_nonzero_gradient
         metrics["l_angle"] + CFG.beta * metrics["l_trans"] + CFG.gamma * metrics["l_ba"],
         rtol=1e-6,
     )
+
+
+def _pixel_points_np(points, conf, coords_gt, valid, K, R, t, has_depth, cfg):
+    """Per-image stage-1 loss of pixel points [H, W, 64, 3], one pixel at a time."""
+    centres = _pixel_centres_np()
+    coord, repro, bce = [], [], []
+    for v in range(H):
+        for u in range(W):
+            r = np.zeros(64)
+            for k in range(64):
+                p, x = _project_np(K, R, t, points[v, u, k])
+                r[k] = np.linalg.norm(p - centres[v, u, k])
+                if valid[v, u, k]:
+                    dist = np.linalg.norm(points[v, u, k] - coords_gt[v, u, k])
+                    coord.append(_soft_clamp_np(dist, cfg.coord_clamp_m))
+                if cfg.min_depth_m <= x[2] <= cfg.max_depth_m and r[k] < cfg.repro_clamp_px:
+                    repro.append(_soft_clamp_np(r[k], cfg.repro_soft_clamp_px))
+                else:
+                    ray = np.linalg.inv(K) @ np.array([*centres[v, u, k], 1.0])
+                    repro.append(np.abs(x - ray / ray[2] * cfg.target_depth_m).sum())
+            target = np.exp(-((r / cfg.sigma_px) ** 2))
+            p_c = np.clip(conf[v, u], cfg.confidence_eps, 1 - cfg.confidence_eps)
+            bce.append(np.mean(-(target * np.log(p_c) + (1 - target) * np.log(1 - p_c))))
+    scene = np.mean(coord) if has_depth else np.mean(repro)
+    return scene + cfg.confidence_weight * np.mean(bce)
+
+
+def test_pixel_points_train_every_pixel_for_its_own_pixel_and_report_the_chosen_one():
+    rng = np.random.default_rng(7)
+    coords, conf, batch, (K, R, t) = _batch(rng)
+    # Pixel points: each patch's point plus a per-pixel jitter, so the 64 points differ.
+    points = coords[:, :, :, None, :] + rng.normal(scale=0.05, size=(2, H, W, 64, 3))
+    pred = (jnp.float32(points), jnp.float32(conf))
+    loss, metrics = jax.jit(lambda p, b: stage1_loss(p, b, CFG))(pred, batch)
+    expected = np.mean(
+        [
+            _pixel_points_np(
+                points[i],
+                conf[i],
+                batch["coords"][i],
+                batch["valid"][i],
+                K,
+                R,
+                t,
+                batch["has_depth"][i],
+                CFG,
+            )
+            for i in range(2)
+        ]
+    )
+    np.testing.assert_allclose(loss, expected, rtol=1e-4)
+    # The metrics are those of the point at each patch's confidence argmax.
+    chosen = np.take_along_axis(points, conf.argmax(-1)[..., None, None], axis=-2)[..., 0, :]
+    _, chosen_metrics = stage1_loss((jnp.float32(chosen), pred[1]), batch, CFG)
+    for key in ("coord_err_cm_median", "keypoint_px_median", "repro_inlier_frac"):
+        np.testing.assert_allclose(metrics[key], chosen_metrics[key], rtol=1e-5)
+    # One point per patch in the [B, h, w, 1, 3] form is the plain per-patch loss.
+    single, _ = stage1_loss((jnp.float32(coords[:, :, :, None]), pred[1]), batch, CFG)
+    plain, _ = stage1_loss((jnp.float32(coords), pred[1]), batch, CFG)
+    np.testing.assert_allclose(single, plain, rtol=1e-6)
+    grads = jax.grad(lambda p: stage1_loss((p, pred[1]), batch, CFG)[0])(pred[0])
+    # Every pixel's point learns: image 0 (no depth) from its reprojection, image 1 where its
+    # pixel has a depth target (the confidence's target is constant).
+    moved = np.any(np.asarray(grads) != 0, axis=-1)
+    assert np.all(np.isfinite(grads))
+    np.testing.assert_array_equal(moved[1], batch["valid"][1])
+    assert moved[0].all()

@@ -250,3 +250,25 @@ def test_stride1_conv_gradients_match_lax():
     dy = jnp.asarray(rng.normal(size=y_ref.shape), jnp.float32)
     for got, expected in zip(vjp(dy)[:2], vjp_ref(dy), strict=True):
         np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
+
+
+def test_pixel_points_give_one_point_per_pixel_and_coord_is_the_one_at_fine_uv(tiny_params):
+    config = dataclasses.replace(TINY, pixel_points=True)
+    params = init_params(jax.random.PRNGKey(0), config)
+    # Only the last coordinate conv grows (3 -> 64 x 3 outputs); the rest of the tree is the
+    # paper's, so a pixel-points net differs from a plain one in that layer alone.
+    last = _table_layers(0.125, 2)[-1]
+    grown = last[0] * last[0] * last[1] * 63 * 3 + 63 * 3
+    assert param_count(params) == param_count(tiny_params) + grown
+    images = jax.random.randint(jax.random.PRNGKey(1), (2, 16, 24, 3), 0, 256).astype(jnp.uint8)
+    points, conf = jax.jit(model.apply_pixel_points)(params, images)
+    assert points.shape == (2, 2, 3, 64, 3) and conf.shape == (2, 2, 3, 64)
+    coords, conf_again = jax.jit(apply)(params, images)
+    np.testing.assert_array_equal(conf, conf_again)
+    best = np.asarray(conf).argmax(-1)
+    expected = np.take_along_axis(np.asarray(points), best[..., None, None], axis=-2)[..., 0, :]
+    np.testing.assert_allclose(coords, expected, rtol=1e-6)
+    # The paper's net: one point per patch, [B, h, w, 1, 3], and apply drops that axis.
+    single, _ = model.apply_pixel_points(tiny_params, images)
+    assert single.shape == (2, 2, 3, 1, 3)
+    np.testing.assert_allclose(apply(tiny_params, images)[0], single[..., 0, :], rtol=1e-6)
