@@ -96,6 +96,12 @@ def run(args: argparse.Namespace) -> dict:
         )["summary"]
         for split in ("train", "test")
     }
+    choice = {
+        split: diagnose.pixel_choice(
+            params, scene.split(split), config, every=args.diagnose_every, progress=False
+        )
+        for split in ("train", "test")
+    }
     at_alpha = next(r for r in sweep["results"] if r["alpha"] == preset_alpha)
     return {
         "name": args.name,
@@ -114,6 +120,7 @@ def run(args: argparse.Namespace) -> dict:
         "sweep": [{"alpha": r["alpha"], **r["summary"]} for r in sweep["results"]],
         "kept_points": kept,
         "diagnose": diagnoses,
+        "pixel_choice": choice,
     }
 
 

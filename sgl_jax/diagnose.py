@@ -14,7 +14,10 @@ separate:
 Per frame it also reports the median reprojection error (px, ground-truth pose) of y to the
 chosen pixel (``keypoint_px``), to its nearest pixel (``nearest_px``) and, with depth, the
 median distance of y to the nearest ground-truth point of its patch (``coord_error_cm``).
-Host-side NumPy/OpenCV around one jitted network call per frame.
+:func:`pixel_choice` measures where the chosen pixel lies against the point's projection, next
+to the centre pixel, a soft-argmax and the nearest pixel; :func:`kept_point_curve` how good the
+points are that each alpha keeps. Host-side NumPy/OpenCV around one jitted network call per
+frame.
 """
 
 from __future__ import annotations
@@ -220,6 +223,85 @@ def kept_point_curve(
             }
         )
     return rows
+
+
+@jax.jit
+def _projected_pixels(params: SGLParams, image: jax.Array, K: jax.Array, cam_to_world):
+    coords, conf = model.apply(params, image[None])
+    R, t = geometry.world_to_cam_from_matrix(cam_to_world)
+    pixels = geometry.project(K, geometry.transform(R, t, coords[0]))
+    return conf[0], pixels
+
+
+def pixel_choice(
+    params: SGLParams,
+    frames: Sequence,
+    config: Config,
+    *,
+    every: int = 1,
+    temperatures: Sequence[float] = (0.1, 1.0),
+    progress: bool = True,
+) -> dict:
+    """Which pixel of its patch the confidence pairs each point with, against alternatives.
+
+    For every ``every``-th frame, each patch's point is projected with the ground-truth pose
+    and its distance (px) is measured to: the confidence's argmax pixel (what SGL pairs it
+    with), the centre pixel (channel ``losses.CENTRE_CHANNEL``, DSAC*'s pairing), the exact
+    patch centre, a soft-argmax of the confidence (``softmax(conf / T)``-weighted mean of the
+    64 pixel centres, per temperature T) and the nearest pixel centre. Patches whose point
+    projects farther than ``loss.metric_inlier_px`` from every pixel of its patch are left out.
+    Returns the pooled medians (keys ``argmax``, ``centre_pixel``, ``patch_centre``,
+    ``soft_argmax_T``, ``nearest``) and ``argmax_is_centre_pixel`` (share of those patches).
+    """
+    if every < 1:
+        raise ValueError(f"every must be >= 1, got {every}")
+    patch = params.config.patch_size
+    offsets = np.asarray(geometry.patch_pixel_offsets(patch), np.float64)  # [64, 2]
+    pooled: dict[str, list[np.ndarray]] = {}
+    at_centre = []
+    for index in progress_bar(
+        range(0, len(frames), every), desc="pixel choice", disable=not progress
+    ):
+        frame = frames[index]
+        height = frame.image.shape[0] // patch * patch
+        width = frame.image.shape[1] // patch * patch
+        conf, pixels = jax.device_get(
+            _projected_pixels(
+                params,
+                jnp.asarray(frame.image[:height, :width]),
+                jnp.asarray(frame.K, jnp.float32),
+                jnp.asarray(frame.cam_to_world, jnp.float32),
+            )
+        )
+        grid_h, grid_w = conf.shape[:2]
+        centres = np.asarray(geometry.patch_pixel_centers(grid_h, grid_w, patch), np.float64)
+        conf = conf.reshape(-1, conf.shape[-1]).astype(np.float64)
+        centres = centres.reshape(-1, conf.shape[-1], 2)
+        pixels = np.asarray(pixels, np.float64).reshape(-1, 1, 2)
+        to_pixel = np.linalg.norm(centres - pixels, axis=-1)  # [N, 64]
+        keep = to_pixel.min(axis=-1) < config.loss.metric_inlier_px
+        rows = np.arange(conf.shape[0])
+        best = conf.argmax(axis=-1)
+        origin = centres[:, 0] - geometry.PIXEL_CENTER_OFFSET  # top-left corner of the patch
+        candidates = {
+            "argmax": to_pixel[rows, best],
+            "centre_pixel": to_pixel[:, losses.CENTRE_CHANNEL],
+            "patch_centre": np.linalg.norm(origin + patch / 2.0 - pixels[:, 0], axis=-1),
+            "nearest": to_pixel.min(axis=-1),
+        }
+        for temperature in temperatures:
+            weights = np.exp((conf - conf.max(axis=-1, keepdims=True)) / temperature)
+            weights /= weights.sum(axis=-1, keepdims=True)
+            soft = origin + (weights @ offsets) + geometry.PIXEL_CENTER_OFFSET
+            candidates[f"soft_argmax_{temperature:g}"] = np.linalg.norm(
+                soft - pixels[:, 0], axis=-1
+            )
+        for key, values in candidates.items():
+            pooled.setdefault(key, []).append(values[keep])
+        at_centre.append(best[keep] == losses.CENTRE_CHANNEL)
+    result = {key: float(np.median(np.concatenate(v))) for key, v in pooled.items()}
+    result["argmax_is_centre_pixel"] = float(np.mean(np.concatenate(at_centre)))
+    return result
 
 
 def format_diagnosis(name: str, split: str, diagnosis: dict) -> str:

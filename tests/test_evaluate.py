@@ -11,7 +11,7 @@ import pytest
 
 import sgl_jax
 from sgl_jax import checkpoint, diagnose, evaluate, model
-from sgl_jax.config import Config, ModelConfig, PnPConfig, save_json
+from sgl_jax.config import Config, LossConfig, ModelConfig, PnPConfig, save_json
 from sgl_jax.data import open_scene, synthetic
 
 BATCH = 2  # 5 test frames: two full batches and a padded one
@@ -197,6 +197,36 @@ def test_diagnosis_matches_numpy_and_true_points_give_the_true_pose(params, fram
         assert summary[way]["median_translation_cm"] == pytest.approx(np.median(t_cm))
     with pytest.raises(ValueError, match="every"):
         diagnose.diagnose_frames(params, frames, config, every=0)
+
+
+def test_pixel_choice_matches_numpy(params, frames):
+    # Every patch counts (the random net's points land anywhere), one frame.
+    config = Config(loss=LossConfig(metric_inlier_px=1e9))
+    result = diagnose.pixel_choice(params, frames, config, every=len(frames), progress=False)
+    frame = frames[0]
+    coords, conf = (np.asarray(x[0], np.float64) for x in model.apply(params, frame.image[None]))
+    w2c = np.linalg.inv(frame.cam_to_world)
+    cam = coords.reshape(-1, 3) @ w2c[:3, :3].T + w2c[:3, 3]
+    uv = (cam[:, :2] / np.maximum(cam[:, 2:], 1e-6)) @ frame.K[:2, :2].T + frame.K[:2, 2]
+    grid_w, n = coords.shape[1], len(uv)
+    corner = np.stack([8 * (np.arange(n) % grid_w), 8 * (np.arange(n) // grid_w)], -1)
+    inside = np.stack([np.arange(64) % 8, np.arange(64) // 8], -1) + 0.5  # pixel centres
+    conf = conf.reshape(n, 64)
+    best = conf.argmax(-1)
+    soft = np.exp((conf - conf.max(-1, keepdims=True)) / 0.1)
+    soft = corner + (soft / soft.sum(-1, keepdims=True)) @ inside
+    to_pixels = np.linalg.norm(uv[:, None] - (corner[:, None] + inside), axis=-1)
+    expected = {
+        "argmax": to_pixels[np.arange(n), best],
+        "centre_pixel": np.linalg.norm(uv - (corner + [4.5, 4.5]), axis=-1),
+        "patch_centre": np.linalg.norm(uv - (corner + 4.0), axis=-1),
+        "soft_argmax_0.1": np.linalg.norm(uv - soft, axis=-1),
+        "nearest": to_pixels.min(-1),
+    }
+    for key, values in expected.items():
+        np.testing.assert_allclose(result[key], np.median(values), rtol=1e-3, err_msg=key)
+    assert result["argmax_is_centre_pixel"] == pytest.approx(np.mean(best == 36))
+    assert result["nearest"] <= result["argmax"]
 
 
 # ---- bin/eval end to end -------------------------------------------------------------------
