@@ -21,14 +21,15 @@ from sgl_jax.runtime import configure_xla_for_cpu
 
 ROWS = (
     ("depth", "data/room", ()),
-    ("sfm-points", "data/room_colmap", ("loss.sparse_targets=true",)),
-    # 100 per metre puts 1 cm of point error on the scale of 1 px of the reprojection terms
-    # (a pixel is 1.4 cm at 2 m for the 160x120 frames).
+    # LossConfig's sparse_weight (100 per metre: 1 cm of point error on the scale of 1 px of
+    # the reprojection terms; a pixel is 1.5 cm at 2 m for the 160x120 frames) and the first
+    # default, 1 per metre.
     (
         "sfm-points-w100",
         "data/room_colmap",
         ("loss.sparse_targets=true", "loss.sparse_weight=100"),
     ),
+    ("sfm-points", "data/room_colmap", ("loss.sparse_targets=true", "loss.sparse_weight=1")),
     ("reprojection-only", "data/room_colmap", ("loss.sparse_targets=false",)),
 )
 

@@ -112,7 +112,10 @@ class LossConfig:
     # Depth-free frames with SfM points (issue 16, losses.sparse_coordinate_terms): patches
     # holding a point learn its position, the others the reprojection loss.
     sparse_targets: bool = False
-    sparse_weight: float = 1.0  # weight (per metre) of a point's distance against the px terms
+    # Weight (per metre) of a point's distance against the px terms. 100 puts 1 cm on the scale
+    # of 1 px at indoor depths and CPU resolutions (1 px = 1.5 cm at 2 m, 160x120): at 5000
+    # steps it gave 14.9 cm against 1.0's failure to pull the points in (docs/ACCURACY.md).
+    sparse_weight: float = 100.0
     sparse_switch_m: float = 0.0  # > 0: DSAC*'s rule, reprojection once within this of it
 
 
