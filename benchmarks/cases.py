@@ -21,7 +21,7 @@ import numpy as np
 import optax
 
 from benchmarks.timing import load_average, median, time_alternating, xla_flops
-from sgl_jax import model
+from sgl_jax import conv_ops, model
 from sgl_jax.config import Config, ModelConfig, load_preset
 
 PAPER_K = np.array([[525.0, 0.0, 320.0], [0.0, 525.0, 240.0], [0.0, 0.0, 1.0]])
@@ -298,21 +298,21 @@ def default_train_step(params: model.SGLParams, shape: Shape):
 
 @contextlib.contextmanager
 def conv_gradients(choice: str):
-    """Traces inside use ``SGL_CONV_GRADIENTS=choice`` (``model.conv_gradient_rewrites``).
+    """Traces inside use ``SGL_CONV_GRADIENTS=choice`` (``conv_ops.conv_gradient_rewrites``).
 
     jit caches traces, so the caches are cleared on entry and exit: functions compiled inside
     keep the choice, functions traced later get the previous setting again.
     """
-    previous = os.environ.get(model.CONV_GRADIENTS_ENV)
-    os.environ[model.CONV_GRADIENTS_ENV] = choice
+    previous = os.environ.get(conv_ops.CONV_GRADIENTS_ENV)
+    os.environ[conv_ops.CONV_GRADIENTS_ENV] = choice
     jax.clear_caches()
     try:
         yield
     finally:
         if previous is None:
-            os.environ.pop(model.CONV_GRADIENTS_ENV)
+            os.environ.pop(conv_ops.CONV_GRADIENTS_ENV)
         else:
-            os.environ[model.CONV_GRADIENTS_ENV] = previous
+            os.environ[conv_ops.CONV_GRADIENTS_ENV] = previous
         jax.clear_caches()
 
 

@@ -1,10 +1,10 @@
-"""Per-layer conv timings: XLA's own gradients vs ``sgl_jax.model``'s rewrites vs PyTorch.
+"""Per-layer conv timings: XLA's own gradients vs ``sgl_jax.conv_ops``'s rewrites vs PyTorch.
 
 ``python -m benchmarks.conv_layers [--repeats N] [--json FILE]`` times, for each convolution
 shape of the paper net at 240x320 (batch 1) and the CPU-preset net at 120x160 (batch 4), one
 jitted forward + backward (input and weight gradients of ``sum(relu(conv(x, w))^2)``) three
 ways, alternately in one process: ``lax`` (``jax.lax.conv_general_dilated`` and the gradients
-XLA derives), ``sgl_jax`` (``model._conv_general_dilated``, what ``nn.Conv`` calls in the
+XLA derives), ``sgl_jax`` (``conv_ops.conv_general_dilated``, what ``nn.Conv`` calls in the
 model) and ``torch`` (``nn.Conv2d``, channels_last; skipped without torch). Medians in ms.
 This is the measurement behind the gradient rewrites in docs/PERFORMANCE.md.
 """
@@ -28,7 +28,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks.timing import median, time_alternating  # noqa: E402
-from sgl_jax import model  # noqa: E402
+from sgl_jax import conv_ops  # noqa: E402
 
 # (net, batch, height, width, in channels, out channels, kernel, stride)
 LAYERS = [
@@ -102,7 +102,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
             return jax.lax.conv_general_dilated(x, w, (stride, stride), pad, dimension_numbers=dims)
 
         def our_conv(x, w, stride=stride, pad=pad, dims=dims):
-            return model._conv_general_dilated(x, w, (stride, stride), pad, dimension_numbers=dims)
+            return conv_ops.conv_general_dilated(
+                x, w, (stride, stride), pad, dimension_numbers=dims
+            )
 
         fns = {"lax": _jax_step(lax_conv, x, w), "sgl_jax": _jax_step(our_conv, x, w)}
         if torch is not None:

@@ -11,16 +11,15 @@ branch: confidence block (3x3 convs 32 s1, 64 s2, 128 s2, 256 s2) and refinement
 128, 1x1 64, BReLU-1) giving Conf ``[h, w, 64]``. Fusion: concat(spatial, confidence block) ->
 1x1 512 ReLU -> 1x1 512 ReLU -> 3x3 conv to 3, plus the scene centre -> Coord ``[h, w, 3]``.
 ``h = H / 8``, ``w = W / 8``. Widths scale by ``ModelConfig.width`` except the 64 confidence
-channels and the 3 coordinate channels. Convolutions keep XLA's forward but take rewritten
-gradients that run faster on XLA:CPU (``_conv_general_dilated``; docs/PERFORMANCE.md); the
-environment variable ``SGL_CONV_GRADIENTS`` (:func:`conv_gradient_rewrites`) switches them.
+channels and the 3 coordinate channels. Every ``nn.Conv`` is given
+:func:`sgl_jax.conv_ops.conv_general_dilated` (XLA's forward, gradients rewritten to run faster on
+XLA:CPU, switched by ``SGL_CONV_GRADIENTS``); that module owns the convolutions themselves.
 """
 
 from __future__ import annotations
 
 import functools
 import math
-import os
 
 import chex
 import flax
@@ -28,6 +27,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from sgl_jax import conv_ops
 from sgl_jax.config import ModelConfig
 
 # 1 - BRELU_MARGIN is the largest confidence, so Conf lies in [0, 1) as the paper states.
@@ -88,155 +88,6 @@ def sinusoidal_position_encoding(height: int, width: int, dim: int) -> jax.Array
     return grid.reshape(height * width, dim)
 
 
-_NHWC = ("NHWC", "HWIO", "NHWC")
-_STRIDE2_MAX_INPUT_CHANNELS = 128  # space-to-depth gradients only below this (measured)
-
-
-def _nhwc_dimensions(lhs_shape, rhs_shape):
-    return jax.lax.conv_dimension_numbers(lhs_shape, rhs_shape, _NHWC)
-
-
-def _conv_nhwc(x: jax.Array, w: jax.Array, padding) -> jax.Array:
-    return jax.lax.conv_general_dilated(x, w, (1, 1), padding, dimension_numbers=_NHWC)
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
-def _conv_stride1(x: jax.Array, w: jax.Array, padding: tuple) -> jax.Array:
-    """A stride-1 NHWC conv (``padding`` as ((top, bottom), (left, right))) whose weight
-    gradient is computed as one explicit conv over the batch (see ``_conv_stride1_bwd``)."""
-    return _conv_nhwc(x, w, padding)
-
-
-def _conv_stride1_fwd(x, w, padding):
-    return _conv_nhwc(x, w, padding), (x, w)
-
-
-def _conv_stride1_bwd(padding, residuals, dy):
-    x, w = residuals
-    dx = jax.vjp(lambda x: _conv_nhwc(x, w, padding), x)[1](dy)[0]
-    # dw[i, j, c, o] = sum over (b, h, w) of x_pad[b, h + i, w + j, c] * dy[b, h, w, o]: a
-    # VALID conv with c as its batch, b as its input feature and dy as a (h, w)-sized kernel.
-    # Written out like this it runs 1.3-3.5x faster on XLA:CPU than the weight gradient XLA
-    # derives itself (docs/PERFORMANCE.md).
-    x_pad = jnp.pad(x, ((0, 0), *padding, (0, 0)))
-    dw = jax.lax.conv_general_dilated(
-        x_pad, dy, (1, 1), "VALID", dimension_numbers=("CHWN", "IHWO", "NHWC")
-    )
-    return dx, dw.transpose(1, 2, 0, 3).astype(w.dtype)
-
-
-_conv_stride1.defvjp(_conv_stride1_fwd, _conv_stride1_bwd)
-
-
-def _stride2_conv_s2d(x: jax.Array, w: jax.Array) -> jax.Array:
-    """The 3x3, stride-2, pad-1 NHWC conv written as space-to-depth + a 2x2 stride-1 conv.
-
-    Output pixel (i, j) reads padded rows 2i..2i+2: in the space-to-depth image (2x2 blocks
-    stacked into 4C channels, order (row, col, c)) that is blocks i..i+1, so the 3x3 kernel,
-    zero-padded to 4x4 and regrouped the same way, becomes a 2x2 kernel over 4C channels.
-    """
-    batch, height, width, channels = x.shape
-    padded = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
-    blocks = padded.reshape(batch, height // 2 + 1, 2, width // 2 + 1, 2, channels)
-    blocks = blocks.transpose(0, 1, 3, 2, 4, 5).reshape(
-        batch, height // 2 + 1, width // 2 + 1, 4 * channels
-    )
-    out = w.shape[-1]
-    kernel = jnp.pad(w, ((0, 1), (0, 1), (0, 0), (0, 0))).reshape(2, 2, 2, 2, channels, out)
-    kernel = kernel.transpose(0, 2, 1, 3, 4, 5).reshape(2, 2, 4 * channels, out)
-    return _conv_stride1(blocks, kernel, ((0, 0), (0, 0)))
-
-
-@jax.custom_vjp
-def _stride2_conv(x: jax.Array, w: jax.Array) -> jax.Array:
-    return jax.lax.conv_general_dilated(x, w, (2, 2), ((1, 1), (1, 1)), dimension_numbers=_NHWC)
-
-
-def _stride2_conv_fwd(x, w):
-    return _stride2_conv(x, w), (x, w)
-
-
-def _stride2_conv_bwd(residuals, dy):
-    # XLA:CPU's gradients of a strided conv run up to 2x slower than those of the equivalent
-    # space-to-depth stride-1 conv; the forward stays the direct conv, which is faster than
-    # the space-to-depth form at wide layers (docs/PERFORMANCE.md).
-    return jax.vjp(_stride2_conv_s2d, *residuals)[1](dy)
-
-
-_stride2_conv.defvjp(_stride2_conv_fwd, _stride2_conv_bwd)
-
-
-CONV_GRADIENTS_ENV = "SGL_CONV_GRADIENTS"
-CONV_GRADIENTS_CHOICES = ("auto", "on", "off")
-
-
-def conv_gradient_rewrites() -> bool:
-    """Whether convs traced now take the rewritten gradients (``_conv_general_dilated``).
-
-    ``SGL_CONV_GRADIENTS``: ``auto`` (default) rewrites on the CPU backend only (measured
-    there; cuDNN has its own gradients), ``on`` everywhere, ``off`` never (XLA's own
-    gradients). Read when a function is traced: set it before the first jit call (or call
-    ``jax.clear_caches()`` after changing it). An environment variable rather than a
-    ``ModelConfig`` field because it changes speed, not the network, so checkpoints must not
-    depend on it.
-    """
-    choice = os.environ.get(CONV_GRADIENTS_ENV, "auto").strip().lower() or "auto"
-    if choice not in CONV_GRADIENTS_CHOICES:
-        raise ValueError(
-            f"{CONV_GRADIENTS_ENV}={choice!r}: expected one of {', '.join(CONV_GRADIENTS_CHOICES)}"
-        )
-    return choice == "on" or (choice == "auto" and jax.default_backend() == "cpu")
-
-
-def _conv_general_dilated(
-    lhs,
-    rhs,
-    window_strides,
-    padding,
-    lhs_dilation=None,
-    rhs_dilation=None,
-    dimension_numbers=None,
-    feature_group_count=1,
-    precision=None,
-):
-    """``lax.conv_general_dilated`` for ``nn.Conv`` with faster gradients on XLA:CPU.
-
-    Where :func:`conv_gradient_rewrites` (default: the CPU backend), plain NHWC convs with
-    a kernel larger than 1x1 go through
-    ``_conv_stride1`` (stride 1) or ``_stride2_conv`` (3x3, stride 2, pad 1, even height and
-    width, fewer than 128 input channels: from 128 on XLA's own gradients were as fast).
-    Same values as ``lax.conv_general_dilated``.
-    """
-    strides = tuple(window_strides)
-    padding = tuple(map(tuple, padding))
-    plain = (
-        conv_gradient_rewrites()
-        and feature_group_count == 1
-        and precision is None
-        and all(d == 1 for d in (lhs_dilation or (1, 1)) + (rhs_dilation or (1, 1)))
-        and dimension_numbers == _nhwc_dimensions(lhs.shape, rhs.shape)
-        and rhs.shape[:2] != (1, 1)
-    )
-    if plain and strides == (1, 1):
-        return _conv_stride1(lhs, rhs, padding)
-    even = lhs.shape[1] % 2 == 0 and lhs.shape[2] % 2 == 0
-    narrow = rhs.shape[2] < _STRIDE2_MAX_INPUT_CHANNELS
-    stride2 = strides == (2, 2) and rhs.shape[:2] == (3, 3) and padding == ((1, 1),) * 2
-    if plain and stride2 and even and narrow:
-        return _stride2_conv(lhs, rhs)
-    return jax.lax.conv_general_dilated(
-        lhs,
-        rhs,
-        window_strides,
-        padding,
-        lhs_dilation=lhs_dilation,
-        rhs_dilation=rhs_dilation,
-        dimension_numbers=dimension_numbers,
-        feature_group_count=feature_group_count,
-        precision=precision,
-    )
-
-
 class _Conv(nn.Module):
     """The table's conv: kernel k, stride s, padding k // 2 (p = 1 for 3x3, 0 for 1x1)."""
 
@@ -261,7 +112,7 @@ class _Conv(nn.Module):
             param_dtype=jnp.float32,
             kernel_init=init,
             bias_init=self.bias_init,
-            conv_general_dilated=_conv_general_dilated,
+            conv_general_dilated=conv_ops.conv_general_dilated,
         )(x)
         return nn.relu(x) if self.relu else x
 

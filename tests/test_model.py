@@ -1,14 +1,13 @@
 """The SGL network: parameter count vs the paper's table, shapes, dtypes, variants, BReLU-1."""
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sgl_jax import model
+from sgl_jax import conv_ops, model
 from sgl_jax.config import ModelConfig
 from sgl_jax.model import apply, brelu1, init_params, param_count, sinusoidal_position_encoding
 
@@ -156,27 +155,6 @@ def test_bad_image_shape(tiny_params):
         apply(tiny_params, jnp.zeros((1, 20, 16, 3), jnp.uint8))
 
 
-@pytest.mark.parametrize("shape", [(2, 12, 16, 5), (1, 10, 6, 8)])
-def test_stride2_conv_matches_lax_in_value_and_gradients(shape):
-    # The model's stride-2 convs take their gradients from a space-to-depth rewrite; it must be
-    # the same linear map as XLA's own strided conv.
-    rng = np.random.default_rng(0)
-    x = jnp.asarray(rng.normal(size=shape), jnp.float32)
-    w = jnp.asarray(rng.normal(size=(3, 3, shape[-1], 7)), jnp.float32)
-    dims = ("NHWC", "HWIO", "NHWC")
-
-    def reference(x, w):
-        return jax.lax.conv_general_dilated(x, w, (2, 2), ((1, 1), (1, 1)), dimension_numbers=dims)
-
-    y_ref, vjp_ref = jax.vjp(reference, x, w)
-    y, vjp = jax.vjp(jax.jit(model._stride2_conv), x, w)
-    np.testing.assert_allclose(y, y_ref, rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(model._stride2_conv_s2d(x, w), y_ref, rtol=1e-5, atol=1e-5)
-    dy = jnp.asarray(rng.normal(size=y_ref.shape), jnp.float32)
-    for got, expected in zip(vjp(dy), vjp_ref(dy), strict=True):
-        np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
-
-
 @pytest.mark.parametrize(("width", "expected"), [(0.125, 14), (1.0, 12)])
 def test_which_convs_take_the_gradient_rewrites(width, expected):
     # Eight stride-1 3x3 convs, plus the stride-2 convs with < 128 input channels: all three
@@ -200,7 +178,7 @@ def test_conv_gradient_switch(monkeypatch):
 
     results = {}
     for choice, rewrites in (("off", 0), ("on", 14), ("auto", 14)):
-        monkeypatch.setenv(model.CONV_GRADIENTS_ENV, choice)
+        monkeypatch.setenv(conv_ops.CONV_GRADIENTS_ENV, choice)
         jax.clear_caches()  # the switch is read when a function is traced
         jaxpr = str(jax.make_jaxpr(loss)(params.variables))
         assert jaxpr.count("custom_vjp_call") == rewrites
@@ -209,47 +187,9 @@ def test_conv_gradient_switch(monkeypatch):
         jax.tree.leaves(results["on"]), jax.tree.leaves(results["off"]), strict=True
     ):
         np.testing.assert_allclose(got, expected, rtol=2e-4, atol=2e-4)
-    monkeypatch.setenv(model.CONV_GRADIENTS_ENV, "fast")
+    monkeypatch.setenv(conv_ops.CONV_GRADIENTS_ENV, "fast")
     with pytest.raises(ValueError, match="SGL_CONV_GRADIENTS"):
-        model.conv_gradient_rewrites()
-
-
-def test_odd_and_one_by_one_convs_stay_on_lax():
-    x = jnp.ones((1, 7, 8, 2))
-    for w, strides, padding in (
-        (jnp.ones((3, 3, 2, 4)), (2, 2), ((1, 1), (1, 1))),  # odd height
-        (jnp.ones((1, 1, 2, 4)), (1, 1), ((0, 0), (0, 0))),  # 1x1: XLA's dot is as fast
-    ):
-        dims = jax.lax.conv_dimension_numbers(x.shape, w.shape, ("NHWC", "HWIO", "NHWC"))
-        ours = functools.partial(
-            model._conv_general_dilated,
-            window_strides=strides,
-            padding=padding,
-            dimension_numbers=dims,
-        )
-        assert "custom_vjp_call" not in str(jax.make_jaxpr(ours)(x, w))
-        np.testing.assert_allclose(
-            ours(x, w),
-            jax.lax.conv_general_dilated(x, w, strides, padding, dimension_numbers=dims),
-        )
-
-
-def test_stride1_conv_gradients_match_lax():
-    rng = np.random.default_rng(1)
-    x = jnp.asarray(rng.normal(size=(2, 9, 11, 5)), jnp.float32)
-    w = jnp.asarray(rng.normal(size=(3, 3, 5, 6)), jnp.float32)
-    padding = ((1, 1), (1, 1))
-    dims = ("NHWC", "HWIO", "NHWC")
-    y_ref, vjp_ref = jax.vjp(
-        lambda x, w: jax.lax.conv_general_dilated(x, w, (1, 1), padding, dimension_numbers=dims),
-        x,
-        w,
-    )
-    y, vjp = jax.vjp(jax.jit(model._conv_stride1, static_argnums=2), x, w, padding)
-    np.testing.assert_allclose(y, y_ref, rtol=1e-5, atol=1e-5)
-    dy = jnp.asarray(rng.normal(size=y_ref.shape), jnp.float32)
-    for got, expected in zip(vjp(dy)[:2], vjp_ref(dy), strict=True):
-        np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
+        conv_ops.conv_gradient_rewrites()
 
 
 def test_pixel_points_give_one_point_per_pixel_and_coord_is_the_one_at_fine_uv(tiny_params):
