@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from sgl_jax import geometry
-from sgl_jax.data import colmap, dsac_layout
+from sgl_jax.data import colmap, colmap_scene, dsac_layout
 from sgl_jax.data.records import DataError, Problems
 
 REPO = Path(__file__).resolve().parents[1]
@@ -150,7 +150,7 @@ def test_model_round_trip_poses_intrinsics_and_observations(tmp_path, fmt):
         np.testing.assert_allclose(T[:3, :3], R.T, atol=1e-12)
         np.testing.assert_allclose(T[:3, 3], -R.T @ t, atol=1e-12)
         K, dist = colmap.camera_intrinsics(model.cameras[camera_id])
-        pixels, xyz = colmap.image_observations(model, image, K, dist)
+        pixels, xyz = colmap_scene.image_observations(model, image, K, dist)
         assert pixels.dtype == np.float32 and xyz.dtype == np.float64
         # Project the stored 3D points with the recovered pose and K (NumPy pinhole).
         cam = (xyz - T[:3, 3]) @ T[:3, :3]
@@ -204,7 +204,7 @@ def test_undistort_points_inverts_colmap_distortion(model, params):
     normalized = rng.uniform(-0.7, 0.7, (200, 2)) * [1.0, 0.75]
     raw = colmap_distort(model, params, normalized)
     K, dist = colmap.camera_intrinsics(colmap.Camera(1, model, 640, 480, np.array(params)))
-    undistorted = colmap.undistort_points(raw, K, dist)
+    undistorted = colmap_scene.undistort_points(raw, K, dist)
     expected = normalized * K[[0, 1], [0, 1]] + K[:2, 2]
     np.testing.assert_allclose(undistorted, expected, atol=1e-6)
 
@@ -219,7 +219,7 @@ def test_undistort_image_follows_the_pixel_centre_convention():
     centres = np.asarray(geometry.pixel_centers(height, width), np.float64)
     image = centres.astype(np.float32)  # [H, W, 2]: channel 0 = x, channel 1 = y
     K, dist = colmap.camera_intrinsics(colmap.Camera(1, model, width, height, np.array(params)))
-    out = colmap.undistort_image(image, K, dist)
+    out = colmap_scene.undistort_image(image, K, dist)
     normalized = (centres.reshape(-1, 2) - K[:2, 2]) / K[[0, 1], [0, 1]]
     source = colmap_distort(model, params, normalized).reshape(height, width, 2)
     interior = np.all((source > 1.0) & (source < [width - 1.0, height - 1.0]), axis=-1)
@@ -229,17 +229,17 @@ def test_undistort_image_follows_the_pixel_centre_convention():
 
 def test_split_every_nth_and_list(tmp_path):
     names = [f"img_{i:02d}.jpg" for i in range(10)][::-1]
-    split = colmap.split_images(names, test_every=4)
+    split = colmap_scene.split_images(names, test_every=4)
     assert split["test"] == ["img_00.jpg", "img_04.jpg", "img_08.jpg"]
     assert len(split["train"]) == 7 and not set(split["train"]) & set(split["test"])
     (tmp_path / "test.txt").write_text("# test images\nimg_03\nimg_07.jpg\n")
-    split = colmap.split_images(names, test_list=tmp_path / "test.txt")
+    split = colmap_scene.split_images(names, test_list=tmp_path / "test.txt")
     assert split["test"] == ["img_03.jpg", "img_07.jpg"]
     (tmp_path / "bad.txt").write_text("img_99\n")
     with pytest.raises(ValueError, match="not in the model"):
-        colmap.split_images(names, test_list=tmp_path / "bad.txt")
+        colmap_scene.split_images(names, test_list=tmp_path / "bad.txt")
     with pytest.raises(ValueError, match="exactly one"):
-        colmap.split_images(names)
+        colmap_scene.split_images(names)
 
 
 def test_bad_files_are_named(tmp_path):
@@ -286,9 +286,9 @@ def check_frame_reprojects(frame) -> None:
 @pytest.mark.parametrize("short_side", [None, 30])
 def test_colmap_project_opens_as_scene(tmp_path, short_side):
     write_project(tmp_path, "txt")
-    assert colmap.is_colmap_scene(tmp_path)
-    (tmp_path / colmap.TEST_LIST_FILE).write_text("seq a/img_002.png\n")
-    splits = colmap.open_colmap_scene(tmp_path, Problems(skip=False), short_side=short_side)
+    assert colmap_scene.is_colmap_scene(tmp_path)
+    (tmp_path / colmap_scene.TEST_LIST_FILE).write_text("seq a/img_002.png\n")
+    splits = colmap_scene.open_colmap_scene(tmp_path, Problems(skip=False), short_side=short_side)
     assert splits["test"].names == ["seq a/img_002"] and len(splits["train"]) == 4
     size = (WIDTH, HEIGHT) if short_side is None else (40, 30)
     for frames in splits.values():
@@ -313,7 +313,9 @@ def test_import_colmap_writes_a_dsac_layout_scene(tmp_path):
     splits = dsac_layout.open_dsac_layout(out, Problems(skip=False))
     assert splits["test"].names == ["seq a-img_001", "seq a-img_004"]
     model = colmap.read_model(tmp_path / "project/sparse/0")
-    by_frame = {colmap.frame_name(im.name).replace("/", "-"): im for im in model.images.values()}
+    by_frame = {
+        colmap_scene.frame_name(im.name).replace("/", "-"): im for im in model.images.values()
+    }
     for which, frames in splits.items():
         for i in range(len(frames)):
             frame = frames[i]
@@ -330,16 +332,16 @@ def test_missing_images_and_mixed_sizes(tmp_path):
     write_project(tmp_path, "txt")
     (tmp_path / "images" / image_file_name(3)).unlink()
     with pytest.raises(DataError, match="img_003.png: image of the COLMAP model is missing"):
-        colmap.open_colmap_scene(tmp_path, Problems(skip=False), test_every=2)
+        colmap_scene.open_colmap_scene(tmp_path, Problems(skip=False), test_every=2)
     problems = Problems(skip=True)
-    splits = colmap.open_colmap_scene(tmp_path, problems, test_every=2)
+    splits = colmap_scene.open_colmap_scene(tmp_path, problems, test_every=2)
     assert len(splits["train"]) + len(splits["test"]) == 4 and len(problems.found) == 1
     text = (tmp_path / "sparse/0/cameras.txt").read_text()
     (tmp_path / "sparse/0/cameras.txt").write_text(
         text.replace("4 SIMPLE_PINHOLE 64 48", "4 SIMPLE_PINHOLE 80 60")
     )
     with pytest.raises(DataError, match="share one size.*64x48.*80x60"):
-        colmap.open_colmap_scene(tmp_path, Problems(skip=True), test_every=2)
+        colmap_scene.open_colmap_scene(tmp_path, Problems(skip=True), test_every=2)
 
 
 def test_pnp_recovers_colmap_poses_with_general_K(tmp_path):
@@ -352,7 +354,7 @@ def test_pnp_recovers_colmap_poses_with_general_K(tmp_path):
     from sgl_jax.pnp import solve_pnp_ransac, solve_pnp_ransac_host
 
     write_project(tmp_path, "bin")
-    splits = colmap.open_colmap_scene(tmp_path, Problems(skip=False), test_every=10)
+    splits = colmap_scene.open_colmap_scene(tmp_path, Problems(skip=False), test_every=10)
     frames = splits["train"]
     config = PnPConfig(inlier_threshold_px=1.0)
     picked = ("seq a/img_005", "seq a/img_003")  # cameras PINHOLE and OPENCV

@@ -17,7 +17,8 @@ import argparse
 import sys
 
 from sgl_jax.cli import common
-from sgl_jax.data.colmap import DEFAULT_TEST_EVERY, import_colmap
+from sgl_jax.data.colmap_import import import_colmap
+from sgl_jax.data.colmap_scene import DEFAULT_TEST_EVERY
 from sgl_jax.data.records import Problems
 
 SHOWN_NAMES = 10  # test image names printed in full before "..."

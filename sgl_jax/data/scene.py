@@ -13,7 +13,7 @@ import os
 from pathlib import Path
 
 from sgl_jax.config import DataConfig
-from sgl_jax.data import cambridge, colmap, dsac_layout, seven_scenes
+from sgl_jax.data import cambridge, colmap_scene, dsac_layout, seven_scenes
 from sgl_jax.data.records import Problems, Scene
 
 DATA_ENV = "SGL_DATA"
@@ -64,7 +64,7 @@ def detect_layout(folder: Path) -> str:
         return "cambridge"
     if dsac_layout.is_dsac_layout(folder):
         return "dsac"
-    if colmap.is_colmap_scene(folder):
+    if colmap_scene.is_colmap_scene(folder):
         return "colmap"
     expected_7scenes = ", ".join(seven_scenes.SPLIT_FILES.values())
     expected_cambridge = ", ".join(cambridge.LIST_FILES.values())
@@ -112,5 +112,5 @@ def open_scene(
     elif layout == "dsac":
         splits = dsac_layout.open_dsac_layout(folder, problems)
     else:
-        splits = colmap.open_colmap_scene(folder, problems, short_side=short_side)
+        splits = colmap_scene.open_colmap_scene(folder, problems, short_side=short_side)
     return Scene(name=name, root=folder, layout=layout, splits=splits, bad_frames=problems.found)

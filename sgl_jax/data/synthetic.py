@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sgl_jax.data import colmap
+from sgl_jax.data import colmap, colmap_scene
 from sgl_jax.data.seven_scenes import COLOR_FOCAL, DEPTH_FOCAL, SPLIT_FILES, camera_intrinsics
 from sgl_jax.geometry import PIXEL_CENTER_OFFSET
 from sgl_jax.progress import progress_bar
@@ -731,7 +731,7 @@ def make_scene(
         model = sparse_model(room, config, poses, names, sparse, np.random.default_rng([seed, 5]))
         colmap.write_text_model(out / "sparse" / "0", model)
         tests = [f"{_frame_name(job)}.png\n" for job in jobs if job["split"] == "test"]
-        (out / colmap.TEST_LIST_FILE).write_text("".join(tests))
+        (out / colmap_scene.TEST_LIST_FILE).write_text("".join(tests))
         meta["sparse"] = dataclasses.asdict(sparse)
         stats = dict(points=len(model.points.ids), observations=len(model.points.tracks))
     (out / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
