@@ -7,9 +7,9 @@ as one matmul per pair, USAC_MAGSAC fundamental-matrix verification with a homog
 for planar pairs, pairs matched by a thread pool, one ``.npz`` per scene and settings), the
 matches' error under ground-truth poses and depth (:func:`ground_truth_errors`), the
 paper's one-match-per-8x8-patch downsampling and track building (:func:`bundle_tracks`,
-:func:`bundle_batch`, host NumPy), and the train-time pixel-wise adjustment
-(:func:`filter_tracks`, jit/vmap-able). Which images form a bundle is
-:mod:`sgl_jax.retrieval`'s job.
+:func:`bundle_batch`). All host-side NumPy/OpenCV: the train-time pixel-wise adjustment the
+jitted step applies to these tables is :mod:`sgl_jax.track_filter`, and which images form a
+bundle is :mod:`sgl_jax.retrieval`'s job.
 
 Pixels follow :mod:`sgl_jax.geometry`: continuous, pixel centres at +0.5. OpenCV puts pixel
 centres at integers, so SIFT keypoints get +0.5 when read.
@@ -29,7 +29,6 @@ from typing import Any
 
 import chex
 import cv2
-import jax.numpy as jnp
 import numpy as np
 
 from sgl_jax import geometry
@@ -621,37 +620,6 @@ def bundle_batch(
         for i in indices.tolist()
     ]
     return {name: np.stack([b[name] for b in per_query]) for name in per_query[0]}
-
-
-def filter_tracks(
-    track_patch: jnp.ndarray,
-    track_pixels: jnp.ndarray,
-    track_mask: jnp.ndarray,
-    keypoint_mask: jnp.ndarray,
-    keypoint_pixels: jnp.ndarray,
-    snap: bool = True,
-) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """The paper's pixel-wise adjustment of a bundle's match table, at train time (jit-able).
-
-    track_patch [T, n] int32, track_pixels [T, n, 2] float32, track_mask [T, n] bool (one
-    bundle, :func:`bundle_tracks`); keypoint_mask [n, h*w] bool (SGL's c_uv >= Thresh) and
-    keypoint_pixels [n, h*w, 2] float32 (SGL's Fine_uv) of the bundle's images.
-
-    An observation whose patch is below the confidence threshold is dropped, and a track left
-    with fewer than two observations is dropped whole (no match remains). With ``snap`` (the
-    paper's pixel-wise match) a kept observation sits at SGL's keypoint pixel of its patch;
-    without, at the SIFT pixel (patch-wise match). Returns pixels [T, n, 2], mask [T, n].
-    """
-    num_tracks, n = track_patch.shape
-    chex.assert_shape(track_pixels, (num_tracks, n, 2))
-    chex.assert_shape(track_mask, (num_tracks, n))
-    chex.assert_shape(keypoint_mask, (n, None))
-    chex.assert_shape(keypoint_pixels, (n, keypoint_mask.shape[1], 2))
-    slots = jnp.arange(n)[None, :]
-    mask = track_mask & keypoint_mask[slots, track_patch]
-    mask = mask & (jnp.sum(mask, axis=1, keepdims=True) >= 2)
-    pixels = keypoint_pixels[slots, track_patch] if snap else track_pixels
-    return jnp.where(mask[..., None], pixels, 0.0).astype(jnp.float32), mask
 
 
 def table_stats(

@@ -3,7 +3,7 @@ confidence filter, and how that frame's kept-patch mosaic changed across the che
 
 Owns :func:`bundle_view` (the numbers behind the figure, from public pieces: the cached
 bundle table, ``bundles.bundle_tracks`` at the network resolution, the network's keypoints and
-``bundles.filter_tracks``, exactly as a stage-2 step sees them) and :func:`show_bundles`
+``track_filter.filter_tracks``, exactly as a stage-2 step sees them) and :func:`show_bundles`
 (``bin/show-bundles``: both PNGs, drawn by :mod:`sgl_jax.figures`).
 """
 
@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from sgl_jax import bundles, checkpoint, evaluate, keypoints, model, runs
+from sgl_jax import bundles, checkpoint, evaluate, keypoints, model, runs, track_filter
 from sgl_jax.config import Config
 from sgl_jax.data import pipeline
 
@@ -68,7 +68,7 @@ def bundle_view(
     tracks, track_pixels, track_mask = (
         bundle[k][:, slots] for k in ("tracks", "track_pixels", "track_mask")
     )
-    pixels, mask = bundles.filter_tracks(
+    pixels, mask = track_filter.filter_tracks(
         tracks, track_pixels, track_mask, kp.mask, kp.pixels, config.bundle.snap_to_keypoints
     )
     pixels, mask = np.asarray(pixels), np.asarray(mask)

@@ -28,7 +28,7 @@ import optax
 import orbax.checkpoint as ocp
 from jax.experimental import multihost_utils
 
-from sgl_jax import bundles, checkpoint, data, keypoints, losses, model, pnp, pose
+from sgl_jax import bundles, checkpoint, data, keypoints, losses, model, pnp, pose, track_filter
 from sgl_jax import config as config_lib
 from sgl_jax import sharding as sharding_lib
 from sgl_jax.config import Config, TrainConfig
@@ -235,7 +235,7 @@ def _stage2_loss(variables, params, batch, init, config: Config):
     def per_bundle(
         coords_b, R_b, t_b, K_b, pose_b, tracks, track_pixels, track_mask, kmask, kpixels, posed
     ):
-        pixels, mask = bundles.filter_tracks(
+        pixels, mask = track_filter.filter_tracks(
             tracks, track_pixels, track_mask, kmask, kpixels, config.bundle.snap_to_keypoints
         )
         return losses.bundle_loss(

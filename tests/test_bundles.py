@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sgl_jax import bundles, geometry, retrieval
+from sgl_jax import bundles, geometry, retrieval, track_filter
 from sgl_jax.config import BundleConfig
 from sgl_jax.data import Frame
 
@@ -463,7 +463,7 @@ def test_filter_tracks_jit_vmap_against_numpy(snap):
     mask = rng.uniform(size=(batch, num_tracks, n)) < 0.7
     kp_mask = rng.uniform(size=(batch, n, patches)) < 0.6
     kp_pixels = rng.uniform(0, 50, (batch, n, patches, 2)).astype(np.float32)
-    fn = jax.jit(jax.vmap(lambda *a: bundles.filter_tracks(*a, snap=snap)))
+    fn = jax.jit(jax.vmap(lambda *a: track_filter.filter_tracks(*a, snap=snap)))
     got_pixels, got_mask = fn(patch, pixels, mask, kp_mask, kp_pixels)
     for b in range(batch):
         ref_pixels, ref_mask = _filter_reference(
