@@ -13,6 +13,8 @@ Owns the on-disk layout of params and how :func:`sgl_jax.load` finds them.
     <workdir>/checkpoints/<step>/params/    the same orbax tree as above (item "params")
     <workdir>/checkpoints/<step>/config/    the full Config as JSON (orbax JsonSave, item
                                             "config"); its "model" section is the architecture
+                                            (:func:`saved_run_config` reads it)
+    <workdir>/config.json                   the run's Config once more (RUN_CONFIG_FILE)
 
 :func:`find_params_dir` accepts either (or ``<workdir>/checkpoints`` or one ``<step>`` dir)
 and picks the highest step whose params directory is complete (orbax's ``_METADATA`` present
@@ -33,6 +35,7 @@ from sgl_jax.config import ModelConfig, from_dict, to_dict
 from sgl_jax.model import SGLParams, init_params
 
 MODEL_CONFIG_FILE = "model_config.json"
+RUN_CONFIG_FILE = "config.json"  # the run's Config at the top of a training workdir
 ORBAX_METADATA_FILE = "_METADATA"
 CHECKPOINTS_DIR = "checkpoints"
 PARAMS_ITEM = "params"
@@ -61,23 +64,32 @@ def save_params(
     return directory
 
 
+def saved_run_config(params_dir: Path) -> tuple[dict, Path] | None:
+    """The full Config dict a training checkpoint saved beside ``params_dir`` (its ``config``
+    item: the first JSON file there with a ``model`` section; orbax writes other files beside
+    it) and that file, or None where ``params_dir`` is no ``<step>/params`` or has none."""
+    config_item = params_dir.parent / CONFIG_ITEM
+    if params_dir.name != PARAMS_ITEM or not config_item.is_dir():
+        return None
+    for candidate in sorted(config_item.iterdir()):
+        if not candidate.is_file():
+            continue
+        try:
+            data = json.loads(candidate.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            continue
+        if isinstance(data, dict) and isinstance(data.get("model"), dict):
+            return data, candidate
+    return None
+
+
 def _model_config_data(params_dir: Path) -> dict | None:
     """The architecture dict beside an orbax params tree, or None if there is none."""
     own = params_dir / MODEL_CONFIG_FILE
     if own.is_file():
         return json.loads(own.read_text())
-    config_item = params_dir.parent / CONFIG_ITEM
-    if params_dir.name == PARAMS_ITEM and config_item.is_dir():
-        for candidate in sorted(config_item.iterdir()):
-            if not candidate.is_file():
-                continue
-            try:
-                data = json.loads(candidate.read_text())
-            except (UnicodeDecodeError, json.JSONDecodeError):
-                continue
-            if isinstance(data, dict) and isinstance(data.get("model"), dict):
-                return data["model"]
-    return None
+    saved = saved_run_config(params_dir)
+    return None if saved is None else saved[0]["model"]
 
 
 def _is_complete(params_dir: Path) -> bool:

@@ -529,22 +529,13 @@ def load_results(path: str | Path) -> list[dict]:
     return results
 
 
-RUN_CONFIG_FILE = "config.json"  # a run Config beside a params directory (optional)
-
-
 def _run_config_data(params_dir: Path, workdir: Path) -> tuple[dict | None, Path | None]:
     """The run's Config dict and its file: the checkpoint's ``config`` item (orbax writes
     other files beside the JSON there), else ``<workdir>/config.json``; (None, None) if none."""
-    item = params_dir.parent / checkpoint.CONFIG_ITEM
-    if params_dir.name == checkpoint.PARAMS_ITEM and item.is_dir():
-        for candidate in sorted(item.iterdir()):
-            try:
-                data = json.loads(candidate.read_text())
-            except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-                continue
-            if isinstance(data, dict) and isinstance(data.get("model"), dict):
-                return data, candidate
-    candidate = workdir / RUN_CONFIG_FILE
+    saved = checkpoint.saved_run_config(params_dir)
+    if saved is not None:
+        return saved
+    candidate = workdir / checkpoint.RUN_CONFIG_FILE
     if not candidate.is_file():
         return None, None
     try:

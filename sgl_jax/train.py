@@ -378,7 +378,7 @@ class BundleBatches:
 
 # The layout sgl_jax.checkpoint documents and sgl_jax.load reads.
 CHECKPOINT_DIR = checkpoint.CHECKPOINTS_DIR
-CONFIG_FILE = "config.json"  # the run's Config beside the checkpoints (evaluate.load_run)
+CONFIG_FILE = checkpoint.RUN_CONFIG_FILE  # the run's Config beside the checkpoints
 METRICS_FILE = "metrics.jsonl"
 TRAIN_STATE_ITEM = "train_state"  # step and optimiser state, beside the params item
 

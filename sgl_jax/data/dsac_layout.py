@@ -30,6 +30,7 @@ from sgl_jax.data.records import (
     Frame,
     FrameList,
     Problems,
+    image_size,
     read_color,
     read_depth_mm,
     read_pose,
@@ -112,7 +113,7 @@ class _DsacSplit:
         depth = _files_by_stem(folder / "depth", (".png",))
         sparse = _files_by_stem(folder / "sparse", (".txt",))
         self.has_depth = bool(depth)
-        self.image_size = _image_size(next(iter(rgb.values())))
+        self.image_size = image_size(next(iter(rgb.values())))
         self.names, self.rgb, self.depth, self.sparse = [], [], [], []
         cam_to_world, Ks = [], []
         for name, image_path in rgb.items():
@@ -158,11 +159,6 @@ class _DsacSplit:
             sparse_pixels=pixels,
             sparse_points=points,
         )
-
-
-def _image_size(path: Path) -> tuple[int, int]:
-    image = read_color(path)
-    return image.shape[1], image.shape[0]
 
 
 def open_dsac_layout(root: Path, problems: Problems) -> dict[str, FrameList]:

@@ -236,6 +236,12 @@ def read_color(path: str | Path, expected_size: tuple[int, int] | None = None) -
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
+def image_size(path: str | Path) -> tuple[int, int]:
+    """``(W, H)`` of the PNG/JPEG at ``path`` (decoded and checked like :func:`read_color`)."""
+    image = read_color(path)
+    return image.shape[1], image.shape[0]
+
+
 def read_depth_mm(path: str | Path, expected_size: tuple[int, int] | None = None) -> np.ndarray:
     """Depth [H, W] float32 metres of a 16-bit PNG in millimetres; 0 and 65535 become 0."""
     path = Path(path)

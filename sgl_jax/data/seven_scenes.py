@@ -20,6 +20,7 @@ from sgl_jax.data.records import (
     Frame,
     FrameList,
     Problems,
+    image_size,
     read_color,
     read_depth_mm,
     read_pose,
@@ -136,7 +137,7 @@ class _SevenScenesSplit:
         if not self.names:
             raise DataError(root / SPLIT_FILES[which], "no usable frames in this split")
         self.cam_to_world = np.stack(poses)
-        self.image_size = _image_size(self.colors[0])
+        self.image_size = image_size(self.colors[0])
         self.K_color = camera_intrinsics(self.image_size, COLOR_FOCAL)
 
     def _depth_path(self, folder: Path, sequence: str, stem: str) -> Path:
@@ -175,11 +176,6 @@ class _SevenScenesSplit:
             depth=depth,
             name=self.names[index],
         )
-
-
-def _image_size(path: Path) -> tuple[int, int]:
-    image = read_color(path)
-    return image.shape[1], image.shape[0]
 
 
 def is_seven_scenes(root: Path) -> bool:
