@@ -1,11 +1,13 @@
 """The benchmark cases. Each ``run_*`` function returns result dicts (see ``benchmarks.run``)
-or raises :class:`Skip` when the module it measures does not exist yet or torch is absent."""
+or raises :class:`Skip` when data it needs (the real 7-Scenes samples) is absent. sgl_jax's own
+modules are imported plainly, so a broken import fails the run instead of skipping a case; only
+the optional PyTorch twin may be missing (:func:`torch_or_skip` says so once)."""
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
-import importlib
+import functools
 import json
 import os
 import subprocess
@@ -67,30 +69,22 @@ class Context:
         return 2.0 * self.peak_size**3 / (min(times["peak"]) * 1e-3) / 1e9
 
 
-def require(name: str):
-    """The module ``name``; :class:`Skip` where it (or something it imports) is missing."""
-    try:
-        return importlib.import_module(name)
-    except ImportError as error:
-        raise Skip(f"{name} cannot be imported yet ({error})") from None
-
-
-def optional_module(name: str):
-    """The module ``name`` or None where :func:`require` would skip."""
-    try:
-        return require(name)
-    except Skip:
-        return None
-
-
 def torch_or_skip(ctx: Context):
+    """The ``torch`` module, or None where the context leaves it out or it is not installed
+    (the optional extra ``bench``); the first time it is missing, stderr says so."""
     if not ctx.use_torch:
         return None
     try:
         import torch
-    except ImportError:
+    except ImportError as error:
+        _say_once(f"  PyTorch twin not timed: torch not installed (extra 'bench'; {error})")
         return None
     return torch
+
+
+@functools.cache
+def _say_once(message: str) -> None:
+    print(message, file=sys.stderr)
 
 
 def model_config(net: str, smoke: bool) -> ModelConfig:
@@ -286,14 +280,10 @@ def stage1_step(train, params: model.SGLParams, batch_np: dict):
 
 
 def default_train_step(params: model.SGLParams, shape: Shape):
-    """The real stage-1 step where ``sgl_jax.train`` imports, else the twin step."""
-    batch_np = synthetic_batch(shape)
-    train = optional_module("sgl_jax.train")
-    if train is None:
-        images = jnp.asarray(batch_np["image"])
-        jitted, carry = jax_twin_step(params, images)
-        return "train_twin", Carry(jitted, carry, images)
-    return "train_stage1", stage1_step(train, params, batch_np)[1]
+    """``("train_stage1", step)``: the real stage-1 step as a :class:`Carry`."""
+    from sgl_jax import train
+
+    return "train_stage1", stage1_step(train, params, synthetic_batch(shape))[1]
 
 
 @contextlib.contextmanager
@@ -342,7 +332,7 @@ def run_forward(ctx: Context, shape: Shape) -> list[dict]:
 
 
 def run_train(ctx: Context, shape: Shape) -> list[dict]:
-    """The twin step (identical in JAX and PyTorch) and, where ``sgl_jax.train`` provides it,
+    """The twin step (identical in JAX and PyTorch) and, unless ``ctx.real_steps`` is off,
     the real stage-1 step, timed alternately with the PyTorch twin step."""
     cfg = model_config(shape.net, ctx.smoke)
     params = random_params(cfg)
@@ -352,19 +342,18 @@ def run_train(ctx: Context, shape: Shape) -> list[dict]:
     twin = step.lower(*carry, images).compile()
     fns = {"twin": Carry(twin, carry, images)}
     flops = {"twin": xla_flops(twin)}
-    train = optional_module("sgl_jax.train") if ctx.real_steps else None
-    if train is not None:
+    if ctx.real_steps:
+        from sgl_jax import train
+
         stage1, fns["stage1"] = stage1_step(train, params, batch_np)
         flops["stage1"] = xla_flops(stage1)
-    elif ctx.real_steps:
-        print("  sgl_jax.train cannot be imported: only the twin step is timed", file=sys.stderr)
     if ctx.conv_ab:
         with conv_gradients("off"):
             step, carry = jax_twin_step(params, images)
             twin_xla = step.lower(*carry, images).compile()
             fns["twin_xla_grads"] = Carry(twin_xla, carry, images)
             flops["twin_xla_grads"] = xla_flops(twin_xla)
-            if train is not None:
+            if ctx.real_steps:
                 stage1_xla, fns["stage1_xla_grads"] = stage1_step(train, params, batch_np)
                 flops["stage1_xla_grads"] = xla_flops(stage1_xla)
     torch = torch_or_skip(ctx)
@@ -458,8 +447,7 @@ def run_train_stage2(ctx: Context, shape: Shape) -> list[dict]:
     timed step (forward, host RANSAC, loss/grad/update). No PyTorch counterpart."""
     import tempfile
 
-    train = require("sgl_jax.train")
-    from sgl_jax import bundles
+    from sgl_jax import bundles, train
     from sgl_jax.data import open_scene, pipeline, synthetic, targets
 
     config = stage2_config(shape, ctx.smoke)
@@ -533,7 +521,7 @@ def pnp_problem(n: int, outlier_fraction: float, seed: int = 0):
 
 
 def run_pnp(ctx: Context, outlier_fraction: float) -> list[dict]:
-    pnp = require("sgl_jax.pnp")
+    from sgl_jax import pnp
     from sgl_jax.config import PnPConfig
 
     n = 300 if ctx.smoke else 4800
@@ -554,7 +542,8 @@ def run_pnp(ctx: Context, outlier_fraction: float) -> list[dict]:
 
 
 def run_predict(ctx: Context, shape: Shape) -> list[dict]:
-    api = require("sgl_jax.api")
+    from sgl_jax import api
+
     cfg = model_config(shape.net, ctx.smoke)
     params = random_params(cfg)
     image = synthetic_batch(shape)["image"][0]
@@ -574,7 +563,7 @@ def run_predict(ctx: Context, shape: Shape) -> list[dict]:
 
 
 def run_evaluate(ctx: Context, shape: Shape, frames: int) -> list[dict]:
-    evaluate = require("sgl_jax.evaluate")
+    from sgl_jax import evaluate
     from sgl_jax.data import Frame
 
     cfg = model_config(shape.net, ctx.smoke)
@@ -612,8 +601,7 @@ def shared_7scenes() -> Path:
 def run_pipeline(ctx: Context) -> list[dict]:
     """``make_batch`` frames/s on the real redkitchen sample (PNG decode, depth registration,
     targets, augmentation) with the 7-Scenes paper preset's data config."""
-    pipeline = require("sgl_jax.data.pipeline")
-    from sgl_jax.data import open_scene
+    from sgl_jax.data import open_scene, pipeline
 
     root = shared_7scenes()
     if not (root / "redkitchen-sample").is_dir():

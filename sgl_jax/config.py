@@ -328,6 +328,8 @@ def load_preset(dataset: str, preset: str = "paper") -> Config:
     try:
         module = importlib.import_module(name)
     except ModuleNotFoundError as error:
+        if error.name not in (PRESET_PACKAGE, name):
+            raise  # the preset exists but imports something missing: that error, unchanged
         raise FileNotFoundError(
             f"preset module {name} is not installed ({error}); reinstall the package "
             "(pip install . or pip install -e . from the clone)"

@@ -30,6 +30,14 @@ def requested_platforms() -> list[str]:
 
 
 def _backend_initialised() -> bool:
+    """Whether JAX has started its backends (and so has read ``XLA_FLAGS`` already).
+
+    JAX has no public query for this: the public ways to look at backends
+    (``jax.devices()``, ``jax.extend.backend.backends()``) start them, which is exactly what
+    must not happen before the flags are set. So this asks the private
+    ``jax._src.xla_bridge.backends_are_initialized`` (side-effect free), and where a JAX
+    release lacks it answers False: the only cost is a missing warning.
+    """
     if "jax" not in sys.modules:
         return False
     try:

@@ -42,3 +42,16 @@ def test_model_config_validates():
         cfg.ModelConfig(patch_size=16)
     with pytest.raises(ValueError, match="spatial_block"):
         dataclasses.replace(cfg.ModelConfig(), spatial_block="mlp")
+
+
+def test_missing_preset_module_is_named_and_other_import_errors_pass_through(monkeypatch):
+    monkeypatch.setitem(cfg.PRESET_MODULES, "nowhere", "no_such_preset")
+    with pytest.raises(FileNotFoundError, match="sgl_jax_configs.no_such_preset"):
+        cfg.load_preset("nowhere")
+
+    def broken_preset(name):
+        raise ModuleNotFoundError("No module named 'some_dependency'", name="some_dependency")
+
+    monkeypatch.setattr(cfg.importlib, "import_module", broken_preset)
+    with pytest.raises(ModuleNotFoundError, match="some_dependency"):
+        cfg.load_preset("synthetic")
