@@ -9,10 +9,12 @@ import pytest
 
 import sgl_jax
 from sgl_jax import geometry
-from sgl_jax.config import ModelConfig, PnPConfig
+from sgl_jax.config import PnPConfig
 from sgl_jax.keypoints import select_keypoints
 from sgl_jax.model import apply
 from sgl_jax.pnp import solve_pnp_ransac_host
+
+from helpers import TINY_MODEL
 
 K = geometry.intrinsics(40.0, 42.0, 23.5, 16.0)
 PNP = dataclasses.replace(PnPConfig(), iterations=50)
@@ -21,9 +23,7 @@ _forward = jax.jit(apply)
 
 @pytest.fixture(scope="module")
 def params():
-    return sgl_jax.init(
-        jax.random.PRNGKey(0), ModelConfig(width=0.125, spatial_layers=2), jnp.array([0.0, 0, 2])
-    )
+    return sgl_jax.init(jax.random.PRNGKey(0), TINY_MODEL, jnp.array([0.0, 0, 2]))
 
 
 def _image(seed, h, w):

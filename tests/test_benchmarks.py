@@ -87,6 +87,7 @@ def _conv_flops(config: ModelConfig, height: int, width: int) -> float:
     return sum(total)
 
 
+@pytest.mark.slow
 def test_smoke_run_writes_the_documented_json(tmp_path):
     out = tmp_path / "bench.json"
     from benchmarks import run
@@ -121,6 +122,7 @@ def test_smoke_run_writes_the_documented_json(tmp_path):
     assert all(s["reason"] for s in report["skipped"])
 
 
+@pytest.mark.slow
 def test_conv_layer_benchmark_smoke_run(tmp_path):
     from benchmarks import conv_layers
 
@@ -227,6 +229,7 @@ def test_gpu_train_summary_from_metrics(tmp_path):
     assert gpu_train.read_metrics(tmp_path / "missing.jsonl") == ([], [])
 
 
+@pytest.mark.slow
 def test_gpu_train_runs_on_cpu(tmp_path):
     # The GPU script's training half with tiny settings on CPU, so that it cannot rot.
     out = tmp_path / "gpu.json"

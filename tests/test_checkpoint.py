@@ -11,10 +11,12 @@ import orbax.checkpoint as ocp
 import pytest
 
 from sgl_jax.checkpoint import find_params_dir, load_params, save_params
-from sgl_jax.config import Config, ModelConfig, to_dict
+from sgl_jax.config import Config, to_dict
 from sgl_jax.model import apply, init_params
 
-CONFIG = ModelConfig(width=0.125, spatial_layers=2)
+from helpers import TINY_MODEL
+
+CONFIG = TINY_MODEL
 
 
 @pytest.fixture(scope="module")

@@ -5,6 +5,7 @@ with data.skip_bad_frames, and a log file of bin/train holds plain progress line
 import importlib
 import importlib.metadata
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -13,7 +14,9 @@ import pytest
 
 from sgl_jax.cli import common
 from sgl_jax.cli import train as train_cli
-from sgl_jax.data import synthetic
+
+import helpers
+from helpers import TINY_SCENE
 
 REPO = Path(__file__).resolve().parents[1]
 # The installed package's console scripts (pyproject.toml [project.scripts]).
@@ -23,11 +26,7 @@ SCRIPTS = {
     if ep.group == "console_scripts"
 }
 TINY_SETS = [
-    "model.width=0.125",
-    "model.spatial_layers=2",
-    "data.image_height=48",
-    "data.image_width=64",
-    "data.augment=false",
+    *helpers.TINY_SETS,
     "train.batch_size=2",
     "train.warmup_steps=0",
     "train.log_every=1",
@@ -36,14 +35,12 @@ TINY_SETS = [
 
 
 @pytest.fixture(scope="module")
-def root(tmp_path_factory):
-    """A data root holding ``tiny`` (64x48, 6 train and 2 test frames) with one truncated
-    training frame (seq-01/frame-000004) and one truncated test frame (seq-02/frame-000001)."""
+def root(tiny_scene, tmp_path_factory):
+    """A copy of the tiny scene's data root (``tiny``: 64x48, 8 train and 4 test frames) with
+    one truncated training frame (seq-01/frame-000004) and one truncated test frame
+    (seq-02/frame-000001)."""
     root = tmp_path_factory.mktemp("data")
-    scene_config = synthetic.SyntheticSceneConfig(
-        width=64, height=48, train_sequences=1, train_frames=6, test_sequences=1, test_frames=2
-    )
-    synthetic.make_scene(root / "tiny", scene_config, seed=0, workers=1, progress=False)
+    shutil.copytree(tiny_scene / "tiny", root / "tiny")
     for frame in ("seq-01/frame-000004", "seq-02/frame-000001"):
         path = root / "tiny" / f"{frame}.color.png"
         path.write_bytes(path.read_bytes()[:200])
@@ -132,6 +129,7 @@ def test_bad_training_frame_is_one_line_without_the_option(root, tmp_path, capsy
     assert "--set data.skip_bad_frames=true" in err
 
 
+@pytest.mark.slow
 def test_bin_train_log_file_skips_bad_frames_and_has_no_carriage_returns(root, tmp_path):
     """bin/train > log 2>&1 with data.skip_bad_frames: the truncated training and test frames
     are left out and named, training goes on, the log has plain progress lines and not one
@@ -151,10 +149,10 @@ def test_bin_train_log_file_skips_bad_frames_and_has_no_carriage_returns(root, t
     assert "\r" not in text
     assert "stage 1: 4/4 step (100%)" in text
     assert "leaving out bad frame seq-01/frame-000004" in text and "truncated PNG" in text
-    assert "left out 1 bad frame(s) of 6" in text
+    assert f"left out 1 bad frame(s) of {TINY_SCENE.train_frames}" in text
     assert "1 bad test frame(s) left out" in text and "seq-02/frame-000001" in text
     evaluation = json.loads((tmp_path / "run" / "eval_test.json").read_text())
-    assert evaluation["summary"]["frames"] == 1
+    assert evaluation["summary"]["frames"] == TINY_SCENE.test_frames - 1
     assert [s["name"] for s in evaluation["skipped"]] == ["seq-02/frame-000001"]
     rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").open()]
     assert [r["step"] for r in rows if r.get("event", "train") == "train"] == [1, 2, 3, 4]

@@ -1,12 +1,9 @@
-"""COLMAP models: a tiny reconstruction written here (text and binary, COLMAP's byte layout),
-read back and checked by reprojection; undistortion against COLMAP's distortion formulas."""
+"""COLMAP models: a tiny reconstruction (written by tests/helpers.py, text and binary, COLMAP's
+byte layout) read back and checked by reprojection; undistortion against COLMAP's formulas."""
 
-import struct
 import subprocess
 import sys
-from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
@@ -14,122 +11,16 @@ from sgl_jax import geometry
 from sgl_jax.data import colmap, colmap_scene, dsac_layout
 from sgl_jax.data.records import DataError, Problems
 
-REPO = Path(__file__).resolve().parents[1]
-
-WIDTH, HEIGHT = 64, 48
-# (model, params): fx != fy and an off-centre principal point where the model allows it.
-CAMERAS = {
-    1: ("PINHOLE", [60.0, 52.0, 30.5, 21.0]),
-    2: ("SIMPLE_RADIAL", [58.0, 33.0, 22.5, -0.08]),
-    3: ("OPENCV", [61.0, 55.0, 29.0, 25.0, -0.1, 0.02, 0.003, -0.002]),
-    4: ("SIMPLE_PINHOLE", [50.0, 32.0, 24.0]),
-}
-
-
-def colmap_distort(model: str, params, normalized: np.ndarray) -> np.ndarray:
-    """Pixels of normalized undistorted camera coordinates [M, 2], COLMAP's formulas."""
-    p = np.asarray(params, np.float64)
-    x, y = normalized[:, 0], normalized[:, 1]
-    if model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
-        fx = fy = p[0]
-        cx, cy = p[1], p[2]
-    else:
-        fx, fy, cx, cy = p[:4]
-    r2 = x * x + y * y
-    k1 = k2 = p1 = p2 = k3 = k4 = k5 = k6 = 0.0
-    if model == "SIMPLE_RADIAL":
-        k1 = p[3]
-    elif model == "RADIAL":
-        k1, k2 = p[3], p[4]
-    elif model == "OPENCV":
-        k1, k2, p1, p2 = p[4:8]
-    elif model == "FULL_OPENCV":
-        k1, k2, p1, p2, k3, k4, k5, k6 = p[4:12]
-    r4, r6 = r2 * r2, r2 * r2 * r2
-    radial = (1 + k1 * r2 + k2 * r4 + k3 * r6) / (1 + k4 * r2 + k5 * r4 + k6 * r6) - 1
-    dx = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-    dy = y * radial + 2 * p2 * x * y + p1 * (r2 + 2 * y * y)
-    return np.stack([fx * (x + dx) + cx, fy * (y + dy) + cy], axis=-1)
-
-
-def make_scene(seed: int = 0):
-    """Points, per-image (camera id, R, t, qvec, raw observations with ids)."""
-    rng = np.random.default_rng(seed)
-    points = rng.uniform(-1.0, 1.0, (30, 3))
-    point_ids = np.arange(100, 130, dtype=np.int64)
-    images = []
-    for image_id, camera_id in zip((1, 2, 3, 4, 5), (1, 2, 3, 4, 1), strict=True):
-        rotvec = rng.normal(0.0, 0.15, 3)
-        R = cv2.Rodrigues(rotvec)[0]
-        t = np.array([0.0, 0.0, 5.0]) + rng.normal(0.0, 0.2, 3)
-        angle = np.linalg.norm(rotvec)
-        qvec = np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * rotvec / angle])
-        cam = points @ R.T + t
-        raw = colmap_distort(*CAMERAS[camera_id], cam[:, :2] / cam[:, 2:])
-        # Two untriangulated keypoints (id -1) and one pointing at a deleted point.
-        xys = np.concatenate([raw, [[5.0, 6.0], [7.5, 8.5], [9.0, 9.0]]])
-        ids = np.concatenate([point_ids, [-1, -1, 999]])
-        images.append((image_id, camera_id, R, t, qvec, xys, ids))
-    return points, point_ids, images
-
-
-def image_file_name(image_id: int) -> str:
-    return f"seq a/img_{image_id:03d}.png"  # a space and a folder, both legal in COLMAP
-
-
-def write_text(directory: Path, points, point_ids, images) -> None:
-    with open(directory / "cameras.txt", "w") as f:
-        f.write("# Camera list\n")
-        for cid, (model, params) in CAMERAS.items():
-            f.write(f"{cid} {model} {WIDTH} {HEIGHT} {' '.join(repr(v) for v in params)}\n")
-    with open(directory / "images.txt", "w") as f:
-        f.write("# Image list with two lines of data per image:\n#   ...\n")
-        for image_id, camera_id, _, t, qvec, xys, ids in images:
-            values = " ".join(repr(float(v)) for v in (*qvec, *t))
-            f.write(f"{image_id} {values} {camera_id} {image_file_name(image_id)}\n")
-            f.write(
-                " ".join(
-                    f"{float(x)!r} {float(y)!r} {i}" for (x, y), i in zip(xys, ids, strict=True)
-                )
-            )
-            f.write("\n")
-    with open(directory / "points3D.txt", "w") as f:
-        f.write("# 3D point list\n")
-        for row, (pid, xyz) in enumerate(zip(point_ids, points, strict=True)):
-            track = " ".join(f"{im[0]} {row}" for im in images)
-            xyz_text = " ".join(repr(float(v)) for v in xyz)
-            f.write(f"{pid} {xyz_text} 10 20 30 0.5 {track}\n")
-
-
-def write_binary(directory: Path, points, point_ids, images) -> None:
-    with open(directory / "cameras.bin", "wb") as f:
-        f.write(struct.pack("<Q", len(CAMERAS)))
-        for cid, (model, params) in CAMERAS.items():
-            model_id = colmap.CAMERA_MODELS[model][0]
-            f.write(struct.pack("<iiQQ", cid, model_id, WIDTH, HEIGHT))
-            f.write(struct.pack(f"<{len(params)}d", *params))
-    with open(directory / "images.bin", "wb") as f:
-        f.write(struct.pack("<Q", len(images)))
-        for image_id, camera_id, _, t, qvec, xys, ids in images:
-            f.write(struct.pack("<i4d3di", image_id, *qvec, *t, camera_id))
-            f.write(image_file_name(image_id).encode() + b"\0")
-            f.write(struct.pack("<Q", len(xys)))
-            for (x, y), i in zip(xys, ids, strict=True):
-                f.write(struct.pack("<ddq", x, y, i))
-    with open(directory / "points3D.bin", "wb") as f:
-        f.write(struct.pack("<Q", len(points)))
-        for row, (pid, xyz) in enumerate(zip(point_ids, points, strict=True)):
-            f.write(struct.pack("<Q3d3Bd", pid, *xyz, 10, 20, 30, 0.5))
-            f.write(struct.pack("<Q", len(images)))
-            for im in images:
-                f.write(struct.pack("<ii", im[0], row))
-
-
-def write_model(directory: Path, fmt: str, seed: int = 0):
-    directory.mkdir(parents=True, exist_ok=True)
-    scene = make_scene(seed)
-    (write_text if fmt == "txt" else write_binary)(directory, *scene)
-    return scene
+from helpers import (
+    CAMERAS,
+    HEIGHT,
+    REPO,
+    WIDTH,
+    colmap_distort,
+    image_file_name,
+    write_model,
+    write_project,
+)
 
 
 @pytest.mark.parametrize("fmt", ["txt", "bin"])
@@ -263,17 +154,6 @@ def test_bad_files_are_named(tmp_path):
         colmap.read_model(tmp_path / "nowhere")
 
 
-def write_project(root: Path, fmt: str = "bin", seed: int = 0):
-    """A COLMAP project: images/<names> (random PNGs) and sparse/0/ (the tiny model)."""
-    scene = write_model(root / "sparse" / "0", fmt, seed)
-    rng = np.random.default_rng(seed)
-    for image_id, *_ in scene[2]:
-        path = root / "images" / image_file_name(image_id)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(path), rng.integers(0, 256, (HEIGHT, WIDTH, 3), dtype=np.uint8))
-    return scene
-
-
 def check_frame_reprojects(frame) -> None:
     """Sparse targets of a frame project onto their pixels with the frame's pose and K."""
     T, K = frame.cam_to_world, frame.K
@@ -300,6 +180,7 @@ def test_colmap_project_opens_as_scene(tmp_path, short_side):
             check_frame_reprojects(frame)
 
 
+@pytest.mark.slow
 def test_import_colmap_writes_a_dsac_layout_scene(tmp_path):
     write_project(tmp_path / "project", "bin")
     out = tmp_path / "scene"

@@ -3,10 +3,11 @@
 import cv2
 import numpy as np
 import pytest
-from test_data_fixtures import write_cambridge
 
 from sgl_jax.config import DataConfig
 from sgl_jax.data import DataError, check_scene, frame_example, open_scene
+
+from helpers import write_cambridge
 
 
 @pytest.fixture

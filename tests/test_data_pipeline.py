@@ -4,7 +4,6 @@ import dataclasses
 
 import numpy as np
 import pytest
-from test_data_fixtures import write_seven_scenes
 
 from sgl_jax.config import DataConfig
 from sgl_jax.data import (
@@ -17,6 +16,8 @@ from sgl_jax.data import (
     pipeline,
 )
 from sgl_jax.data.records import Frame, FrameList
+
+from helpers import write_seven_scenes
 
 CONFIG = DataConfig(image_height=24, image_width=32, prefetch=2, loader_threads=2)
 

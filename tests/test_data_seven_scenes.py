@@ -6,12 +6,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from test_data_fixtures import write_seven_scenes
 
 from sgl_jax.data import DataError, check_scene, find_scene, open_scene
 from sgl_jax.data.check import cross_view_distances, neighbour_pairs, sequence_of
 from sgl_jax.data.records import read_depth_mm, read_pose
 from sgl_jax.data.seven_scenes import camera_intrinsics, register_depth
+
+from helpers import write_seven_scenes
 
 
 def test_reads_layout_poses_and_scaled_intrinsics(tmp_path):

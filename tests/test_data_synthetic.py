@@ -80,14 +80,15 @@ def test_trajectories_smooth_distinct_and_test_inside_training_region():
 
 
 @pytest.fixture(scope="module")
-def tiny_scene(tmp_path_factory):
+def room_scene(tmp_path_factory):
+    """This module's own room (32x24, two training sequences, seed 1), not the tiny scene."""
     out = tmp_path_factory.mktemp("synthetic") / "room"
     make_scene(out, TINY, seed=1, progress=False)
     return out
 
 
-def test_written_scene_reads_back_with_seven_scenes_loader(tiny_scene):
-    scene = open_scene(tiny_scene.name, tiny_scene.parent)
+def test_written_scene_reads_back_with_seven_scenes_loader(room_scene):
+    scene = open_scene(room_scene.name, room_scene.parent)
     train, test = scene.split("train"), scene.split("test")
     assert scene.layout == "7scenes" and (len(train), len(test)) == (32, 3)
     assert train.names[0] == "seq-01/frame-000000" and test.names[0] == "seq-03/frame-000000"
@@ -101,30 +102,31 @@ def test_written_scene_reads_back_with_seven_scenes_loader(tiny_scene):
     points, mask = scene_coordinates(frame.depth, frame.K, frame.cam_to_world)
     size = np.array(TINY.room_size)
     assert np.all(points[mask] > -0.05) and np.all(points[mask] < size + 0.05)
-    raw = (tiny_scene / "seq-01/frame-000002.depth.png").read_bytes()
+    raw = (room_scene / "seq-01/frame-000002.depth.png").read_bytes()
     assert len(raw) > 0
 
 
-def test_written_depth_is_consistent_across_views(tiny_scene):
-    report = check_scene(tiny_scene.name, tiny_scene.parent, pair_gap=1, progress=False)
+def test_written_depth_is_consistent_across_views(room_scene):
+    report = check_scene(room_scene.name, room_scene.parent, pair_gap=1, progress=False)
     assert report["bad_frames"] == []
     # at 32x24 a pixel spans ~8 cm at 2 m: agreement to a few cm shows depth, K and poses agree
     assert report["cross_view_depth_error_cm"] < 5.0
 
 
-def test_deterministic_for_a_seed(tmp_path, tiny_scene):
+def test_deterministic_for_a_seed(tmp_path, room_scene):
     again = tmp_path / "again"
     make_scene(again, TINY, seed=1, progress=False, workers=1)
-    files = sorted(p.relative_to(tiny_scene) for p in tiny_scene.rglob("*") if p.is_file())
+    files = sorted(p.relative_to(room_scene) for p in room_scene.rglob("*") if p.is_file())
     assert files == sorted(p.relative_to(again) for p in again.rglob("*") if p.is_file())
     for name in files:
-        assert (tiny_scene / name).read_bytes() == (again / name).read_bytes(), name
+        assert (room_scene / name).read_bytes() == (again / name).read_bytes(), name
     other = tmp_path / "other"
     make_scene(other, dataclasses.replace(TINY, test_frames=1), seed=2, progress=False)
     first = "seq-01/frame-000000.color.png"
-    assert (other / first).read_bytes() != (tiny_scene / first).read_bytes()
+    assert (other / first).read_bytes() != (room_scene / first).read_bytes()
 
 
+@pytest.mark.slow
 def test_command_line_tools_write_and_check_a_scene(tmp_path):
     repo = Path(__file__).resolve().parents[1]
     out = tmp_path / "synthetic" / "room"

@@ -5,7 +5,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_data_fixtures import write_seven_scenes
 
 from sgl_jax import geometry
 from sgl_jax.config import DataConfig
@@ -17,6 +16,8 @@ from sgl_jax.data import (
     scene_coordinates,
 )
 from sgl_jax.data.augment import jitter_colors, sample_warp, warp_image
+
+from helpers import write_seven_scenes
 
 
 def _scene(seed=0, size=(48, 32)):

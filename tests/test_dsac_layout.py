@@ -9,7 +9,6 @@ import cv2
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
-from test_colmap import write_project  # tests/ is on sys.path under pytest
 
 from sgl_jax import geometry
 from sgl_jax.data import dsac_layout
@@ -17,6 +16,8 @@ from sgl_jax.data.check import check_scene
 from sgl_jax.data.records import DataError, Problems
 from sgl_jax.data.seven_scenes import open_seven_scenes
 from sgl_jax.data.synthetic import SyntheticSceneConfig, make_scene
+
+from helpers import write_project
 
 REPO = Path(__file__).resolve().parents[1]
 WIDTH, HEIGHT = 40, 24
@@ -177,6 +178,7 @@ def run_check_data(scenes: list[str], data_root: Path) -> dict[str, tuple[int, s
     return {scene: (running[scene].returncode, *outputs[scene]) for scene in scenes}
 
 
+@pytest.mark.slow
 def test_scenes_in_each_layout_pass_check_data(tmp_path):
     """A synthetic 7-Scenes scene, the same frames rewritten in the DSAC*/ACE layout, and a
     COLMAP project: check-data accepts each, and the rewritten scene is as consistent."""

@@ -2,8 +2,6 @@
 callable's pose against sgl_jax.predict, loading without the training code, the CLI."""
 
 import json
-import subprocess
-import sys
 
 import jax
 import numpy as np
@@ -14,6 +12,8 @@ import sgl_jax
 from sgl_jax import checkpoint, export, model
 from sgl_jax.cli import export as export_cli
 from sgl_jax.config import Config, save_json
+
+from helpers import run_script
 
 predict = jax.jit(sgl_jax.predict, static_argnames="pnp_config")
 
@@ -55,17 +55,9 @@ def test_loaded_localize_equals_predict(exported, params, frames):  # noqa: F811
     assert solved > 0  # the comparison was between real poses, not identity fallbacks
 
 
+@pytest.mark.slow
 def test_loading_and_localizing_import_no_training_code(exported):
-    script = (
-        "import sys, numpy as np\n"
-        "import sgl_jax.export as e\n"
-        f"m = e.load({str(exported)!r})\n"
-        "K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])\n"
-        "image = np.random.default_rng(0).integers(0, 256, (48, 64, 3), dtype=np.uint8)\n"
-        "result = m(image, K)\n"
-        "print(sorted(n for n in sys.modules if n.split('.')[0] == 'sgl_jax'))\n"
-    )
-    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    run = run_script("export_load_only.py", str(exported))
     assert run.returncode == 0, run.stderr
     loaded = run.stdout.strip().splitlines()[-1]
     for training in ("sgl_jax.train", "sgl_jax.losses", "sgl_jax.bundles", "sgl_jax.data"):

@@ -11,7 +11,9 @@ from sgl_jax import conv_ops, model
 from sgl_jax.config import ModelConfig
 from sgl_jax.model import apply, brelu1, init_params, param_count, sinusoidal_position_encoding
 
-TINY = ModelConfig(width=0.125, spatial_layers=2)  # same as test_api/test_checkpoint
+from helpers import TINY_MODEL
+
+TINY = TINY_MODEL
 
 
 @pytest.fixture(scope="module")
@@ -168,7 +170,7 @@ def test_which_convs_take_the_gradient_rewrites(width, expected):
 
 def test_conv_gradient_switch(monkeypatch):
     # SGL_CONV_GRADIENTS=off traces XLA's own gradients; the values and gradients agree.
-    config = ModelConfig(width=0.125, spatial_layers=2)
+    config = TINY_MODEL
     params = init_params(jax.random.PRNGKey(0), config)
     images = jnp.asarray(np.random.default_rng(0).integers(0, 256, (1, 32, 48, 3)), jnp.float32)
 

@@ -1,13 +1,13 @@
 """Packaging: pyproject names every package folder, and the presets load by import from a
 directory outside the clone (the wheel itself is built and used in ``.ci/wheel_smoke.sh``)."""
 
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from sgl_jax import config as cfg
+
+from helpers import run_script
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -29,15 +29,9 @@ def test_pyproject_lists_every_package_folder():
         assert (REPO / "configs" / f"{module}.py").is_file()
 
 
+@pytest.mark.slow
 def test_presets_load_by_import_from_another_directory(tmp_path):
-    code = (
-        "from sgl_jax import config as c; "
-        "print(sorted((d, p, c.load_preset(d, p).dataset) for d in c.PRESET_MODULES "
-        "for p in ('cpu', 'paper')))"
-    )
-    result = subprocess.run(
-        [sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120
-    )
+    result = run_script("load_presets.py", cwd=tmp_path, timeout=120)
     assert result.returncode == 0, result.stderr
     for dataset in cfg.PRESET_MODULES:
         assert f"('{dataset}', 'cpu', '{dataset}')" in result.stdout

@@ -6,12 +6,11 @@ from pathlib import Path
 
 import pytest
 from test_metrics import PAPER_SOURCE, _latex_rows
-from test_train import tiny  # noqa: F401 - the tiny scene and config of the training tests
 
 from sgl_jax import metrics, reproduce, train
 from sgl_jax.cli import reproduce as reproduce_cli
 
-# The tiny config of the training tests as --set flags (the cells' own settings come after).
+# The tiny config (conftest's tiny_config) as --set flags (the cells' own settings come after).
 TINY_KEYS = (
     "model.width",
     "data.image_height",
@@ -60,15 +59,15 @@ def test_dry_run_prints_every_cell_and_writes_nothing(tmp_path, capsys):
     assert commands[5].startswith(f"bin/train --scene KingsCollege --workdir {out}/s4/KingsCollege")
 
 
+@pytest.mark.slow
 def test_two_cells_end_to_end_with_a_failure_resume(
-    tiny,  # noqa: F811 - the fixture imported above
-    tmp_path,
-    capsys,
-    monkeypatch,
+    tiny_scene, tiny_config, tmp_path, capsys, monkeypatch
 ):
-    _, config, root = tiny
+    config, root = tiny_config, tmp_path / "data"
     # Two scenes with one config: the second cell reuses the first one's compiled steps.
-    (root / "copy").symlink_to(root / "tiny", target_is_directory=True)
+    root.mkdir()
+    for name in ("tiny", "copy"):
+        (root / name).symlink_to(tiny_scene / "tiny", target_is_directory=True)
     sets = [f"{key}={_value(config, key)}" for key in TINY_KEYS]
     sets += ["train.stage1_steps=2", "train.stage2_steps=0", "eval.batch_size=2"]
     out = tmp_path / "reproduce"

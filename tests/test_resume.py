@@ -2,6 +2,7 @@
 same seed (across the stage boundary); a NaN stops training with a clear message and leaves
 the last good checkpoint restorable."""
 
+import dataclasses
 import json
 
 import jax
@@ -10,40 +11,37 @@ import pytest
 
 from sgl_jax import config as config_lib
 from sgl_jax import train
-from sgl_jax.config import BundleConfig, Config, DataConfig, ModelConfig, TrainConfig
-from sgl_jax.data import open_scene, synthetic
+from sgl_jax.config import Config, TrainConfig
+from sgl_jax.data import open_scene
+
+from helpers import tiny_config
+
+pytestmark = pytest.mark.slow  # every test here trains
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    root = tmp_path_factory.mktemp("data")
-    scene_config = synthetic.SyntheticSceneConfig(
-        width=64, height=48, train_sequences=1, train_frames=8, test_sequences=1, test_frames=2
-    )
-    synthetic.make_scene(root / "tiny", scene_config, seed=0, progress=False)
-    return open_scene(str(root / "tiny"))
+def scene(tiny_scene):
+    return open_scene(str(tiny_scene / "tiny"))
 
 
 def _config(**train_fields) -> Config:
+    """The tiny config with short stages, checkpoints every 3 steps, augmentation on (so the
+    resumed run must also redraw the same random augmentations) and fewer tracks."""
     fields = dict(
-        batch_size=2,
         stage1_steps=3,
         stage2_steps=2,
         learning_rate=1e-3,
-        warmup_steps=0,
-        stage2_warmup_steps=0,
-        bundle_size=2,
+        stage2_learning_rate=TrainConfig().stage2_learning_rate,
         checkpoint_every=3,
         keep_checkpoints=2,
         log_every=1,
     )
     fields.update(train_fields)
-    return Config(
-        dataset="synthetic",
-        model=ModelConfig(width=0.125, spatial_layers=2),
-        data=DataConfig(image_height=48, image_width=64),
-        bundle=BundleConfig(max_tracks=32, min_matches=8),
-        train=TrainConfig(**fields),
+    config = tiny_config(**fields)
+    return dataclasses.replace(
+        config,
+        data=dataclasses.replace(config.data, augment=True),
+        bundle=dataclasses.replace(config.bundle, max_tracks=32),
     )
 
 

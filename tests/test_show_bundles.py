@@ -8,7 +8,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_train import tiny  # noqa: F401 - the tiny scene and config of the training tests
 
 import sgl_jax
 from sgl_jax import bundles, model, show_bundles, train
@@ -18,10 +17,11 @@ from sgl_jax.data import open_scene, synthetic
 
 
 @pytest.fixture(scope="module")
-def covisible(tiny, tmp_path_factory):  # noqa: F811 - fixture argument
-    """``tiny``'s config on a 64x48 scene with 40 training frames: the 8 frames of ``tiny``
-    span the whole trajectory (45 deg apart), so no pair has SIFT matches; 40 give 10-24."""
-    _, config, _ = tiny
+def covisible(tiny_config, tmp_path_factory):
+    """The tiny config on a 64x48 scene with 40 training frames: the 8 frames of the tiny
+    scene span the whole trajectory (45 deg apart), so no pair has SIFT matches; 40 give
+    10-24."""
+    config = tiny_config
     # SIFT at full resolution: at the bundles' default 0.75 a 64x48 frame keeps too few.
     config = dataclasses.replace(config, bundle=dataclasses.replace(config.bundle, sift_scale=1.0))
     root = tmp_path_factory.mktemp("covisible")

@@ -9,7 +9,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_data_fixtures import write_cambridge
 from test_losses import (
     CFG,
     H,
@@ -26,6 +25,8 @@ from sgl_jax.cli import train as train_cli
 from sgl_jax.config import DataConfig, load_preset, override
 from sgl_jax.data import augment, open_scene, pipeline
 from sgl_jax.data.records import Frame
+
+from helpers import write_cambridge
 
 SPARSE = dataclasses.replace(CFG, sparse_targets=True, sparse_weight=7.0)
 
@@ -251,6 +252,7 @@ def _tiny_cambridge_config():
     )
 
 
+@pytest.mark.slow
 def test_cambridge_preset_trains_from_the_nvm_points(cambridge, tmp_path):
     assert load_preset("cambridge", "cpu").loss.sparse_targets
     assert load_preset("cambridge", "paper").loss.sparse_targets

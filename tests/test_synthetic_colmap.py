@@ -8,10 +8,11 @@ import cv2
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
-from test_colmap import write_model
 
 from sgl_jax import geometry
 from sgl_jax.data import colmap, open_scene, synthetic
+
+from helpers import write_model
 
 TINY = synthetic.SyntheticSceneConfig(
     width=48,

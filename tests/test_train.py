@@ -11,35 +11,17 @@ import pytest
 
 from sgl_jax import bundles, checkpoint, losses, model, train
 from sgl_jax.cli import train as train_cli
-from sgl_jax.config import BundleConfig, Config, DataConfig, ModelConfig, TrainConfig
-from sgl_jax.data import open_scene, pipeline, synthetic
+from sgl_jax.config import Config, ModelConfig, TrainConfig
+from sgl_jax.data import open_scene, pipeline
+
+from helpers import TINY_SETS
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    """A 64x48 synthetic scene (8 train, 4 test frames) and a matching tiny config."""
-    root = tmp_path_factory.mktemp("data")
-    scene_config = synthetic.SyntheticSceneConfig(
-        width=64, height=48, train_sequences=1, train_frames=8, test_sequences=1, test_frames=4
-    )
-    synthetic.make_scene(f"{root}/tiny", scene_config, seed=0, progress=False)
-    config = Config(
-        dataset="synthetic",
-        model=ModelConfig(width=0.125, spatial_layers=2),
-        data=DataConfig(image_height=48, image_width=64, augment=False),
-        bundle=BundleConfig(max_tracks=64, min_matches=8),
-        train=TrainConfig(
-            batch_size=2,
-            stage1_steps=8,
-            stage2_steps=4,
-            learning_rate=2e-3,
-            stage2_learning_rate=1e-4,
-            warmup_steps=0,
-            stage2_warmup_steps=0,
-            bundle_size=2,
-        ),
-    )
-    return open_scene(f"{root}/tiny"), config, root
+def tiny(tiny_scene, tiny_config):
+    """The tiny scene (conftest: 64x48, 8 train and 4 test frames), the tiny config and the
+    data root holding the scene."""
+    return open_scene(f"{tiny_scene}/tiny"), tiny_config, tiny_scene
 
 
 def test_schedule_warmup_then_cosine_matches_hand_computation():
@@ -86,6 +68,7 @@ def _state(config: Config, frames) -> train.TrainState:
     return train.create_train_state(params, config.train)
 
 
+@pytest.mark.slow
 def test_stage1_steps_lower_the_loss(tiny):
     scene, config, _ = tiny
     frames = scene.split("train")
@@ -100,6 +83,7 @@ def test_stage1_steps_lower_the_loss(tiny):
     assert int(state.step) == 8
 
 
+@pytest.mark.slow
 def test_stage2_batches_and_steps_lower_the_loss(tiny, tmp_path):
     scene, config, _ = tiny
     frames = scene.split("train")
@@ -237,15 +221,12 @@ def test_bundle_batches_map_match_pixels_onto_the_cropped_example(tiny):
     assert target_error(mapped((0.0, 0.0))) > 2.0  # the crop ignored: rows 3 px off
 
 
+@pytest.mark.slow
 def test_bin_train_runs_both_stages_then_evaluates(tiny, tmp_path, capsys):
     _, _, root = tiny
     workdir = tmp_path / "run"
     tiny_sets = [
-        "model.width=0.125",
-        "model.spatial_layers=2",
-        "data.image_height=48",
-        "data.image_width=64",
-        "data.augment=false",
+        *TINY_SETS,
         "bundle.max_tracks=64",
         "bundle.min_matches=8",
         "train.batch_size=2",
@@ -305,6 +286,7 @@ def _pixel_gap_px(params, frames) -> float:
     return float(np.median(np.concatenate(gaps)))
 
 
+@pytest.mark.slow
 def test_confidence_pixel_gap_shrinks_with_training(tiny, tmp_path):
     """Issue 11's keypoint-point coupling on a tiny scene: with the points trained to be the
     scene point at the confidence's pixel, the confidence's pixel moves towards where the
