@@ -247,3 +247,60 @@ def test_gpu_train_runs_on_cpu(tmp_path):
     _, eval_rows = gpu_train.read_metrics(tmp_path / "w" / "run" / "metrics.jsonl")
     assert len(run["evaluations"]) == len(eval_rows) == 2  # eval_every 1, 2 steps
     assert gpu_train.main(["--json", str(out), "--steps", "0"]) == 2
+
+
+def test_time_to_accuracy_first_hit_best_and_stage_filter(tmp_path):
+    from benchmarks import time_to_accuracy
+
+    run = tmp_path / "runs" / "job"
+    run.mkdir(parents=True)
+    evals = [(1, 100, 30.0, 9.0), (1, 200, None, None), (1, 300, 9.0, 4.0), (1, 400, 8.0, 4.5)]
+    evals += [(2, 410, 4.0, 1.5)]
+    rows = [
+        {"event": "eval", "stage": s, "step": n, "train_s": n / 10, "wall_s": n / 9}
+        | {"test_median_cm": cm, "test_median_deg": deg}
+        for s, n, cm, deg in evals
+    ]
+    rows.append({"event": "train", "stage": 1, "step": 400, "steps_per_second": 5.0})
+    (run / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    (run / "config.json").write_text(json.dumps({"train": {"stage1_steps": 400}}))
+    records = tmp_path / "records"
+    records.mkdir()
+    (records / "job.json").write_text(json.dumps({"commit": "abc", "cpu": {"model": "x"}}))
+    out = tmp_path / "out.json"
+    argv = [str(run), "--stage", "1", "--records", str(records), "--json", str(out)]
+    assert time_to_accuracy.main(argv) == 0
+    (row,) = json.loads(out.read_text())["runs"]
+    hit = row["first_reached"]["10cm_5deg"]
+    assert (hit["step"], hit["train_s"]) == (300, 30.0)  # the null (failed) median is skipped
+    assert row["first_reached"]["5cm_2deg"] is None  # only reached in stage 2
+    assert row["best"]["step"] == 400 and row["steps_per_second"] == {"1": 5.0}
+    assert row["config"]["stage1_steps"] == 400 and row["record"]["commit"] == "abc"
+    all_stages = time_to_accuracy.describe(run / "metrics.jsonl", None, None)
+    assert all_stages["first_reached"]["5cm_2deg"]["step"] == 410
+    assert time_to_accuracy.main([str(tmp_path / "nothing")]) == 2
+
+
+def test_loop_timers_wrap_and_restore():
+    from benchmarks import loop
+    from sgl_jax import sharding
+    from sgl_jax import train as train_lib
+    from sgl_jax.data import pipeline
+
+    originals = (train_lib.train_step_stage1, sharding.shard_batch, pipeline.make_batch)
+    next_fn = pipeline.BatchIterator.__next__
+    timers = loop.LoopTimers()
+    with timers.patch():
+        assert train_lib.train_step_stage1 is not originals[0]
+        assert pipeline.BatchIterator.__next__ is not next_fn
+        timers.add("batch_wait", 0.5)
+        timers.timed("x", lambda: None, stage=2)()
+    assert (train_lib.train_step_stage1, sharding.shard_batch, pipeline.make_batch) == originals
+    assert pipeline.BatchIterator.__next__ is next_fn
+    assert timers.per_step_ms(1, 10) == {"batch_wait": 50.0}
+    assert timers.calls[2]["x"] == 1
+    config = loop.loop_config(True, 6, 2)
+    train = config.train
+    assert (train.stage1_steps, train.stage2_steps, train.eval_every) == (6, 2, 0)
+    assert train.log_every == 3
+    assert config.data.image_height == 32
