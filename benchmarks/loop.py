@@ -61,19 +61,25 @@ class LoopTimers:
         self.seconds[stage][name] += seconds
         self.calls[stage][name] += 1
 
-    def timed(self, name: str, fn, stage: int | None = None):
+    def timed(self, name: str, fn, stage: int | None = None, first: str | None = None):
+        """``fn`` timed under ``name``; its first call in a stage under ``first`` if given (the
+        compiling step call, and the metrics fetch that waits for that step)."""
+
         @functools.wraps(fn)
         def wrapper(*args, **kwargs):
+            where = self.stage if stage is None else stage
+            seen = self.calls[where][name] + self.calls[where].get(first, 0)
+            label = first if first is not None and seen == 0 else name
             start = time.perf_counter()
             try:
                 return fn(*args, **kwargs)
             finally:
-                self.add(name, time.perf_counter() - start, stage)
+                self.add(label, time.perf_counter() - start, where)
 
         return wrapper
 
     def staged_step(self, stage: int, fn):
-        timed = self.timed("step_call", fn, stage)
+        timed = self.timed("step_call", fn, stage, first="first_step_call")
 
         @functools.wraps(fn)
         def wrapper(*args, **kwargs):
@@ -94,7 +100,9 @@ class LoopTimers:
             (
                 train_lib,
                 "_finite_or_raise",
-                self.timed("metrics_fetch", train_lib._finite_or_raise),
+                self.timed(
+                    "metrics_fetch", train_lib._finite_or_raise, first="first_metrics_fetch"
+                ),
             ),
             (train_lib, "save_checkpoint", self.timed("checkpoint", train_lib.save_checkpoint)),
             (sharding, "shard_batch", self.timed("shard_batch", sharding.shard_batch)),
@@ -120,8 +128,12 @@ class LoopTimers:
                 setattr(owner, name, old)
 
     def per_step_ms(self, stage: int, steps: int) -> dict[str, float]:
-        """Milliseconds per step of each timed function in ``stage``."""
-        return {k: 1e3 * v / max(steps, 1) for k, v in sorted(self.seconds[stage].items())}
+        """Milliseconds per step of each timed function in ``stage`` (``first_*``: the first
+        call's milliseconds, not spread over the steps)."""
+        return {
+            k: 1e3 * v / (1 if k.startswith("first_") else max(steps, 1))
+            for k, v in sorted(self.seconds[stage].items())
+        }
 
 
 def loop_config(smoke: bool, stage1_steps: int, stage2_steps: int):
@@ -261,7 +273,7 @@ def run_loop(
                 "isolated_ms_max": float(np.max(times)),
                 "loop_over_isolated": loop_rate / isolated_rate if loop_rate else None,
                 "target": 0.9,
-                "loop_ms_per_step_in": timers.per_step_ms(stage, steps + 1),
+                "loop_ms_per_step_in": timers.per_step_ms(stage, steps),
                 "calls": dict(timers.calls[stage]),
                 "loop_wall_s": wall,
                 "loop_cpu_s": cpu,

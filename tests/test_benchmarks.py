@@ -294,11 +294,13 @@ def test_loop_timers_wrap_and_restore():
         assert train_lib.train_step_stage1 is not originals[0]
         assert pipeline.BatchIterator.__next__ is not next_fn
         timers.add("batch_wait", 0.5)
-        timers.timed("x", lambda: None, stage=2)()
+        step = timers.timed("x", lambda: None, stage=2, first="first_x")
+        step(), step(), step()
     assert (train_lib.train_step_stage1, sharding.shard_batch, pipeline.make_batch) == originals
     assert pipeline.BatchIterator.__next__ is next_fn
     assert timers.per_step_ms(1, 10) == {"batch_wait": 50.0}
-    assert timers.calls[2]["x"] == 1
+    assert dict(timers.calls[2]) == {"first_x": 1, "x": 2}  # the first (compiling) call apart
+    assert set(timers.per_step_ms(2, 2)) == {"first_x", "x"}
     config = loop.loop_config(True, 6, 2)
     train = config.train
     assert (train.stage1_steps, train.stage2_steps, train.eval_every) == (6, 2, 0)
