@@ -278,11 +278,31 @@ def run_loop(
                 "loop_wall_s": wall,
                 "loop_cpu_s": cpu,
                 "loop_cores_busy": cpu / wall if wall else None,
-                "load_avg_1min": {"before": load_before, "after_loop": load_loop},
-                "load_avg_end": load_after,
+                "load_avg_loop": {"before": load_before, "after": load_loop},
+                "load_avg_1min": load_after,
                 "unit": "steps/s; loop rate = steps_per_second of the stage's last metrics row "
                 "(compile step excluded); isolated = mean of back-to-back blocked calls",
             }
+        )
+    return rows
+
+
+SMOKE = dict(stage1_steps=6, stage2_steps=2, isolated_steps={1: 3, 2: 2}, scene_frames=8)
+
+
+def run_case(ctx) -> list[dict]:
+    """The ``benchmarks.run`` case ``loop_vs_step``: :func:`run_loop`'s rows with the table's
+    columns (``jax_ms`` = the loop's ms per step, ``items_per_s`` = its steps/s)."""
+    rows = run_loop(ctx.smoke, **(SMOKE if ctx.smoke else {}))
+    for row in rows:
+        row.update(
+            jax_ms=row["loop_ms_per_step"],
+            torch_ms=None,
+            speedup_vs_torch=None,
+            flops=None,
+            gflops_per_s=None,
+            fraction_of_matmul_peak=None,
+            items_per_s=row["loop_steps_per_s"],
         )
     return rows
 

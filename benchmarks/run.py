@@ -3,7 +3,8 @@
 Times, in one process, the jitted forward and train steps of the paper-size and CPU-preset
 nets against the PyTorch twin (run alternately), their XLA FLOPs and fraction of an fp32 matmul
 peak measured in the same run, PnP+RANSAC, ``predict``, batch evaluation, the data pipeline,
-the stage-2 bundle preparation on real 7-Scenes frames and the peak RSS of a training process.
+the stage-2 bundle preparation on real 7-Scenes frames, the training loop's steps/s against the
+isolated step's (``benchmarks.loop``) and the peak RSS of a training process.
 Prints a table; ``--json`` writes ``{"meta", "cases", "skipped"}``: ``meta`` records versions,
 XLA flags, load and the CPU (model and instruction-set flags, ``timing.cpu_info``); each case
 has name, jax_ms, torch_ms, speedup_vs_torch (torch_ms / jax_ms), flops, gflops_per_s and
@@ -30,7 +31,7 @@ from sgl_jax.runtime import configure_xla_for_cpu
 
 def plan(smoke: bool):
     """``[(name, thunk(ctx) -> rows)]`` in run order."""
-    from benchmarks import cases
+    from benchmarks import cases, loop
     from benchmarks.cases import Shape
 
     if smoke:
@@ -71,6 +72,7 @@ def plan(smoke: bool):
     )
     entries.append(("data_pipeline", cases.run_pipeline))
     entries.append(("bundle_prep", cases.run_bundle_prep))
+    entries.append(("loop_vs_step", loop.run_case))
     entries.append(
         (f"peak_rss/{rss.tag}", partial(cases.run_peak_rss, shape=rss, steps=1 if smoke else 2))
     )
