@@ -271,7 +271,9 @@ def stage1_step(train, params: model.SGLParams, batch_np: dict):
     """``sgl_jax.train.train_step_stage1`` compiled for this batch, and a :class:`Carry` that
     runs it on a private copy of ``params`` (the step donates its state)."""
     config = dataclasses.replace(Config(), model=params.config)
-    own = params.replace(variables=jax.tree.map(jnp.copy, params.variables))
+    # All of params, scene_center included: the donated state owns every leaf, and a second
+    # call on the same params (the --conv-ab pass) would find its scene_center deleted.
+    own = jax.tree.map(jnp.copy, params)
     state = train.create_train_state(own, config.train, stage=1)
     batch = {k: jnp.asarray(v) for k, v in batch_np.items()}
     key = jax.random.key(0)
