@@ -14,7 +14,8 @@ Where the loop's time goes: :class:`LoopTimers` wraps, for the duration of the r
 functions the loop calls (nothing in ``sgl_jax`` changes): ``next()`` of the stage-1 batch
 iterator (waiting for the prefetch thread), ``shard_batch`` (host -> device copy), the step
 call (dispatch; it returns before the step ends where XLA runs asynchronously), the metrics
-fetch at log steps (waits for the step), checkpoint saves, and, in the producer threads,
+fetch at log steps (waits for the step), checkpoint saves, the step's PRNG key (``step_key``,
+a small JAX computation per step), and, in the producer threads,
 ``make_batch`` / ``BundleBatches`` (the batch assembly and augmentation that shares the cores
 with the step). The process CPU time over the loop says how many cores the run kept busy.
 """
@@ -105,6 +106,7 @@ class LoopTimers:
                 ),
             ),
             (train_lib, "save_checkpoint", self.timed("checkpoint", train_lib.save_checkpoint)),
+            (train_lib, "step_key", self.timed("step_key", train_lib.step_key)),
             (sharding, "shard_batch", self.timed("shard_batch", sharding.shard_batch)),
             (
                 pipeline.BatchIterator,
