@@ -189,26 +189,46 @@ def _coordinate_terms(coords, coords_gt, valid, config: LossConfig, anchor=None)
     return masked_mean(per_patch, has_target), err, has_target
 
 
+def _dsac_reprojection_cost(points_cam, err_px, fallback_pixels, K, config: LossConfig):
+    """DSAC*'s per-point depth-free cost and validity (shapes ``[...]``): the soft-clamped
+    reprojection error ``err_px`` where the camera-frame point ``points_cam [..., 3]`` is
+    valid, else the L1 distance (m) to the point at target_depth_m on the ray through
+    ``fallback_pixels [..., 2]``."""
+    depth = points_cam[..., 2]
+    ok = (
+        (depth >= config.min_depth_m)
+        & (depth <= config.max_depth_m)
+        & (err_px < config.repro_clamp_px)
+    )
+    fallback = geometry.backproject(
+        jnp.asarray(K, points_cam.dtype),
+        fallback_pixels,
+        jnp.full(fallback_pixels.shape[:-1], config.target_depth_m, points_cam.dtype),
+    )
+    pull = jnp.sum(jnp.abs(points_cam - fallback), axis=-1)
+    return jnp.where(ok, soft_clamp(err_px, config.repro_soft_clamp_px), pull), ok
+
+
+def _sparse_mix(err, has_target, repro_cost, config: LossConfig):
+    """Mean of ``sparse_weight`` x the soft-clamped point distance ``err`` where a target
+    exists (and, with ``sparse_switch_m``, is still farther than it), else ``repro_cost``."""
+    use_point = has_target
+    if config.sparse_switch_m > 0:
+        use_point = has_target & (jax.lax.stop_gradient(err) > config.sparse_switch_m)
+    point_cost = config.sparse_weight * soft_clamp(err, config.coord_clamp_m)
+    return jnp.mean(jnp.where(use_point, point_cost, repro_cost))
+
+
 def _reprojection_terms(coords, K, cam_to_world, config: LossConfig, anchor=None):
     coords = jnp.asarray(coords)
     errors, points_cam = patch_reprojection_errors(coords, K, cam_to_world)
     nearest = _take_channel(errors, jnp.argmin(jax.lax.stop_gradient(errors), axis=-1))
     # With an anchor the point must reproject onto its anchor pixel, not anywhere in the patch.
     target_err = nearest if anchor is None else _take_channel(errors, anchor)
-    depth = points_cam[..., 2]
-    ok = (
-        (depth >= config.min_depth_m)
-        & (depth <= config.max_depth_m)
-        & (target_err < config.repro_clamp_px)
-    )
     h, w = coords.shape[:2]
     half = PAPER_PATCH_SIZE / 2.0
     centre = (geometry.patch_origins(h, w, PAPER_PATCH_SIZE) + half).astype(coords.dtype)
-    fallback = geometry.backproject(
-        jnp.asarray(K, coords.dtype), centre, jnp.full((h, w), config.target_depth_m, coords.dtype)
-    )
-    pull = jnp.sum(jnp.abs(points_cam - fallback), axis=-1)
-    per_patch = jnp.where(ok, soft_clamp(target_err, config.repro_soft_clamp_px), pull)
+    per_patch, ok = _dsac_reprojection_cost(points_cam, target_err, centre, K, config)
     return jnp.mean(per_patch), errors, nearest, ok, per_patch
 
 
@@ -234,11 +254,7 @@ def sparse_coordinate_terms(
     """
     chex.assert_equal_shape_prefix([coords, coords_gt, valid, repro_per_patch], 2)
     err, has_target = nearest_target_error(coords, coords_gt, valid)
-    use_point = has_target
-    if config.sparse_switch_m > 0:
-        use_point = has_target & (jax.lax.stop_gradient(err) > config.sparse_switch_m)
-    point_cost = config.sparse_weight * soft_clamp(err, config.coord_clamp_m)
-    return jnp.mean(jnp.where(use_point, point_cost, repro_per_patch)), err, has_target
+    return _sparse_mix(err, has_target, repro_per_patch, config), err, has_target
 
 
 def _confidence_terms(conf, errors, config: LossConfig):
@@ -350,24 +366,10 @@ def _pixel_point_terms(points, coords_gt, valid, K, cam_to_world, config: LossCo
     h, w = points.shape[:2]
     centers = geometry.patch_pixel_centers(h, w, PAPER_PATCH_SIZE).astype(points.dtype)
     own_pixel_err = safe_norm(geometry.project(K, points_cam) - centers)  # [h, w, 64]
-    depth = points_cam[..., 2]
-    ok = (
-        (depth >= config.min_depth_m)
-        & (depth <= config.max_depth_m)
-        & (own_pixel_err < config.repro_clamp_px)
-    )
-    fallback = geometry.backproject(
-        jnp.asarray(K, points.dtype), centers, jnp.full((h, w, 64), config.target_depth_m)
-    )
-    pull = jnp.sum(jnp.abs(points_cam - fallback), axis=-1)
-    repro_pixel = jnp.where(ok, soft_clamp(own_pixel_err, config.repro_soft_clamp_px), pull)
+    repro_pixel, _ = _dsac_reprojection_cost(points_cam, own_pixel_err, centers, K, config)
     depth_free = jnp.mean(repro_pixel)
     if config.sparse_targets:  # SfM observations are targets of the pixel they fall on
-        use_point = valid
-        if config.sparse_switch_m > 0:
-            use_point = valid & (jax.lax.stop_gradient(err) > config.sparse_switch_m)
-        point_cost = config.sparse_weight * soft_clamp(err, config.coord_clamp_m)
-        depth_free = jnp.mean(jnp.where(use_point, point_cost, repro_pixel))
+        depth_free = _sparse_mix(err, valid, repro_pixel, config)
     return coord_loss, jnp.mean(repro_pixel), depth_free, own_pixel_err
 
 
