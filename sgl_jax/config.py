@@ -44,8 +44,15 @@ class ModelConfig:
     # predicts a point for each of the patch's 64 pixels and Coord is the one at Fine_uv, so
     # the 2D-3D pair agrees by construction (docs/DESIGN.md, "Pixel points").
     pixel_points: bool = False
+    # How many of the six 3x3 convs at 1/8 resolution (R2's two, R3's three, the coordinate
+    # output, in network order) keep their 3x3 kernel; the later ones become 1x1. The
+    # coordinate's receptive field is 17 + 16 * context_3x3 px: 113 px at 6 (the paper), which
+    # is a fifth of a 640x480 frame's width but 70 % of a 160x120 one's (docs/DESIGN.md).
+    context_3x3: int = 6
 
     def __post_init__(self) -> None:
+        if not 0 <= self.context_3x3 <= 6:
+            raise ValueError(f"context_3x3 must be in 0..6, got {self.context_3x3}")
         if self.patch_size != PAPER_PATCH_SIZE:
             raise ValueError(
                 f"patch_size={self.patch_size}: the network's three stride-2 convolutions fix "
@@ -76,6 +83,11 @@ class PnPConfig:
     iterations: int = 1000
     confidence: float = 0.999
     refine: bool = True  # cv2.solvePnPRefineLM on the RANSAC inliers
+    # Then LM again on the correspondences within each fraction x inlier_threshold_px of the
+    # refined pose, in turn: a robust fit annealed towards the well-fitting points (the
+    # points' errors are correlated and heavy-tailed, so 5-10 px residuals pull a plain
+    # least-squares fit). Synthetic scene: 11.9 -> 6.8 cm on the same net (docs/ACCURACY.md).
+    refine_shrink: tuple = (0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2)
     min_points: int = 6
     ransac_method: str = "p3p"  # minimal solver in RANSAC: p3p, ap3p, sqpnp or epnp
 
@@ -244,6 +256,11 @@ def _parse_value(text: str, current: Any) -> Any:
         return int(text)
     if isinstance(current, float):
         return float(text)
+    if isinstance(current, tuple):
+        # a flat tuple of numbers, comma separated ("" is the empty tuple)
+        if any(isinstance(item, tuple) for item in current):
+            raise ValueError(f"nested tuples cannot be set from the command line, got {text!r}")
+        return tuple(float(item) for item in text.split(",") if item.strip())
     return text
 
 

@@ -158,14 +158,16 @@ class SGLNet(nn.Module):
         for features, stride in ((32, 1), (64, 2), (128, 2), (256, 2)):
             r = conv(c(features), 3, stride)(r)
         r1 = r
-        r = conv(c(256), 3)(r)
+        # kernel(i): the i-th of the six 3x3 convs at 1/8 resolution (ModelConfig.context_3x3).
+        kernel = lambda i: 3 if i < cfg.context_3x3 else 1  # noqa: E731
+        r = conv(c(256), kernel(0))(r)
         r = conv(c(256), 1)(r)
-        r = conv(c(256), 3)(r)
+        r = conv(c(256), kernel(1))(r)
         r2 = r + r1
-        r = conv(c(512), 3)(r2)
+        r = conv(c(512), kernel(2))(r2)
         r = conv(c(512), 1)(r)
-        r = conv(c(512), 3)(r)
-        r = conv(c(512), 3, relu=False)(r)
+        r = conv(c(512), kernel(3))(r)
+        r = conv(c(512), kernel(4), relu=False)(r)
         r = r + conv(c(512), 1, relu=False)(r2)
         r = self._spatial_block(r, conv, c(512), dtype)
 
@@ -191,7 +193,7 @@ class SGLNet(nn.Module):
             cfg.coord_init_scale**2, "fan_in", "truncated_normal"
         )
         points = CONF_CHANNELS if cfg.pixel_points else 1
-        offsets = conv(points * COORD_CHANNELS, 3, relu=False, kernel_init=coord_init)(f)
+        offsets = conv(points * COORD_CHANNELS, kernel(5), relu=False, kernel_init=coord_init)(f)
         offsets = offsets.reshape(*offsets.shape[:-1], points, COORD_CHANNELS)
         return offsets.astype(jnp.float32), conf
 

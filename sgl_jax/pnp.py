@@ -4,10 +4,11 @@ Owns :class:`PnPResult`, :func:`solve_pnp_ransac_host` (NumPy in, NumPy out, nev
 bad correspondences) and :func:`solve_pnp_ransac`, its traced twin that reaches the host
 through ``jax.pure_callback`` (works under ``jax.jit`` and, one problem at a time, under
 ``jax.vmap``). Steps: ``cv2.solvePnPRansac`` with the minimal solver named by
-``PnPConfig.ransac_method``, then ``cv2.solvePnPRefineLM`` on the RANSAC inliers, then the inlier
-mask recomputed from the refined pose (reprojection error below the threshold and in front of
-the camera) over all valid correspondences. Too few valid points, a degenerate set or an
-OpenCV failure gives ``success = False``, the identity pose and an empty inlier mask.
+``PnPConfig.ransac_method``, then ``cv2.solvePnPRefineLM`` on the RANSAC inliers and again on
+the correspondences within each ``PnPConfig.refine_shrink`` fraction of the threshold in turn,
+then the inlier mask recomputed from the refined pose (reprojection error below the threshold
+and in front of the camera) over all valid correspondences. Too few valid points, a degenerate
+set or an OpenCV failure gives ``success = False``, the identity pose and an empty inlier mask.
 Poses are world-to-camera (see :mod:`sgl_jax.geometry`); 2D points are pixel-centre
 coordinates, as :func:`sgl_jax.keypoints.select_keypoints` returns them.
 """
@@ -112,6 +113,13 @@ def solve_pnp_ransac_host(
         if config.refine:
             inl = inliers.reshape(-1)
             rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
+            everywhere = np.ones(len(obj), bool)
+            for fraction in config.refine_shrink:
+                threshold = fraction * config.inlier_threshold_px
+                keep = _reprojection_inliers(obj, img, everywhere, K, rvec, tvec, threshold)
+                if keep.sum() < config.min_points:
+                    break
+                rvec, tvec = cv2.solvePnPRefineLM(obj[keep], img[keep], K, None, rvec, tvec)
     except cv2.error:
         return _failure(n)
     if not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):

@@ -214,3 +214,20 @@ def test_pixel_points_give_one_point_per_pixel_and_coord_is_the_one_at_fine_uv(t
     single, _ = model.apply_pixel_points(tiny_params, images)
     assert single.shape == (2, 2, 3, 1, 3)
     np.testing.assert_allclose(apply(tiny_params, images)[0], single[..., 0, :], rtol=1e-6)
+
+
+@pytest.mark.parametrize("context_3x3", [6, 2, 0])
+def test_context_3x3_sets_the_receptive_field(context_3x3):
+    """The columns whose pixels move one patch's Coord span 17 + 16 * context_3x3 px."""
+    config = dataclasses.replace(TINY, context_3x3=context_3x3)
+    params = init_params(jax.random.PRNGKey(0), config)
+    image = 0.5 + 0.1 * jax.random.normal(jax.random.PRNGKey(1), (1, 128, 128, 3))
+    grad = jax.grad(lambda x: apply(params, x)[0][0, 8, 8].sum())(image)
+    columns = np.flatnonzero(np.abs(np.asarray(grad[0])).sum(axis=(0, 2)) > 0)
+    assert columns.max() - columns.min() + 1 == 17 + 16 * context_3x3
+    # the same six convs, now 1x1, in the table's parameter count
+    layers = _table_layers(TINY.width, TINY.spatial_layers)
+    low_res_3x3 = [4, 6, 7, 9, 10, len(layers) - 1]  # R2 two, R3 three, coordinate output
+    for index in low_res_3x3[context_3x3:]:
+        layers[index] = (1, *layers[index][1:])
+    assert param_count(params) == _count(layers)

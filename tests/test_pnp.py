@@ -2,11 +2,13 @@
 
 import dataclasses
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from sgl_jax import config as config_lib
 from sgl_jax.config import PnPConfig
 from sgl_jax.pnp import solve_pnp_ransac, solve_pnp_ransac_host
 
@@ -129,3 +131,39 @@ def test_failure_degenerate_and_non_finite():
 def test_mismatched_lengths_raise():
     with pytest.raises(ValueError, match="same length"):
         solve_pnp_ransac_host(np.zeros((5, 3)), np.zeros((4, 2)), np.ones(5, bool), K)
+
+
+def _pose_error_m(result, R, t):
+    return float(np.linalg.norm(result.cam_to_world[:3, 3] - (-R.T @ t)))
+
+
+def test_annealed_refinement_drops_biased_points_within_the_threshold():
+    """The left third of the image is displaced 5-9 px (inside the 10 px threshold, like a
+    region of badly regressed points): LM on all RANSAC inliers is pulled by it; the
+    refine_shrink rounds end on the clean points, near the LM fit of the clean points alone
+    (computed here directly with OpenCV from the true pose)."""
+    world, observed, R, t, _ = _problem(3, n=300, outliers=0.0, noise_px=0.5)
+    rng = np.random.default_rng(3)
+    biased = observed[:, 0] < 213
+    observed[biased, 0] += rng.uniform(5.0, 9.0, biased.sum())
+    mask = np.ones(len(world), bool)
+    plain = solve_pnp_ransac_host(world, observed, mask, K, PnPConfig(refine_shrink=()))
+    annealed = solve_pnp_ransac_host(world, observed, mask, K, PnPConfig())
+    assert bool(plain.success) and bool(annealed.success)
+    rvec, _ = cv2.Rodrigues(R)
+    clean = ~biased
+    rvec, tvec = cv2.solvePnPRefineLM(world[clean], observed[clean], K, None, rvec, t.copy())
+    R_clean, _ = cv2.Rodrigues(rvec)
+    clean_error = float(np.linalg.norm(-R_clean.T @ tvec.ravel() + R.T @ t))
+    plain_error, annealed_error = _pose_error_m(plain, R, t), _pose_error_m(annealed, R, t)
+    assert clean_error < annealed_error < 0.2 * plain_error  # 0.1 / 1.9 / 17.6 mm
+    # the reported inliers are still those within the full threshold
+    assert int(plain.num_inliers) == int(annealed.num_inliers) == len(world)
+
+
+def test_refine_shrink_is_settable_from_the_command_line():
+    config = config_lib.override(config_lib.Config(), ["pnp.refine_shrink=0.8,0.5"])
+    assert config.pnp.refine_shrink == (0.8, 0.5)
+    assert config_lib.override(config, ["pnp.refine_shrink="]).pnp.refine_shrink == ()
+    with pytest.raises(ValueError, match="nested"):
+        config_lib.override(config, ["eval.thresholds=5,5"])
