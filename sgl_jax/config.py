@@ -117,6 +117,9 @@ class LossConfig:
     repro_soft_clamp_px: float = 10.0  # valid reprojection errors above this grow as sqrt
     confidence_eps: float = 1e-4  # BCE clips Conf to [eps, 1 - eps]
     use_depth: bool = True  # False: reprojection loss even for frames that have depth
+    # Frames with depth add this x their reprojection loss (px) to the coordinate loss (m), so
+    # the points are also fitted in the image-space units PnP scores (0: the 3D loss alone).
+    depth_repro_weight: float = 0.0
     metric_inlier_px: float = 10.0  # logged fraction of patches reprojecting within this
     pose_huber_px: float = 3.0  # Huber threshold of the differentiable pose refinement
     pose_damping: float = 1e-4  # LM damping lambda * diag(H) of the pose refinement

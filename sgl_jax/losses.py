@@ -336,7 +336,8 @@ def _stage1_image(coords, conf, coords_gt, valid, K, cam_to_world, has_depth, co
         depth_free_loss, _, _ = sparse_coordinate_terms(
             coords, coords_gt, valid, repro_patch, config
         )
-    scene_loss = jnp.where(use_depth, coord_loss, depth_free_loss)
+    depth_loss = coord_loss + config.depth_repro_weight * repro_loss
+    scene_loss = jnp.where(use_depth, depth_loss, depth_free_loss)
     return {
         "loss": scene_loss + config.confidence_weight * conf_loss,
         "coord_loss": coord_loss,

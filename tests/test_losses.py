@@ -373,6 +373,11 @@ def test_stage1_loss_combines_per_image_terms_and_metrics():
     loss_nd, _ = stage1_loss(pred, batch, no_depth)
     repro1 = float(reprojection_loss(pred[0][1], batch["K"][1], batch["cam_to_world"][1], CFG))
     np.testing.assert_allclose(loss_nd, 0.5 * (repro0 + bce0 + repro1 + bce1), rtol=1e-4)
+    # depth_repro_weight adds the reprojection loss (NumPy reference) to the depth image only.
+    repro1_np, _, _ = _numpy_reprojection_and_confidence(coords[1], conf[1], K, R, t, CFG)
+    both = dataclasses.replace(CFG, depth_repro_weight=0.03)
+    loss_both, _ = stage1_loss(pred, batch, both)
+    np.testing.assert_allclose(loss_both, expected + 0.5 * 0.03 * repro1_np, rtol=1e-4)
 
 
 def test_stage1_gradient_is_finite_and_batch_helpers_average():
