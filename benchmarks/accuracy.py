@@ -103,6 +103,7 @@ def run(args: argparse.Namespace) -> dict:
         for split in ("train", "test")
     }
     at_alpha = next(r for r in sweep["results"] if r["alpha"] == preset_alpha)
+    probes = _probes(args, params, config) if args.probes else None
     return {
         "name": args.name,
         "command": "python -m benchmarks.accuracy " + shlex.join(sys.argv[1:]),
@@ -121,7 +122,35 @@ def run(args: argparse.Namespace) -> dict:
         "kept_points": kept,
         "diagnose": diagnoses,
         "pixel_choice": choice,
+        "probes": probes,
     }
+
+
+def _probes(args: argparse.Namespace, params, config) -> dict:
+    """Test medians of the synthetic scene's probes (``synthetic.make_scene(probe=...)``: only
+    new viewpoints, only new lighting, neither) at the run's alpha, rendered from the scene's
+    own ``scene.json`` (config and seed) into a temporary folder."""
+    import tempfile
+
+    from sgl_jax import data, evaluate
+    from sgl_jax.data import synthetic
+
+    if args.scene != "synthetic":
+        raise SystemExit("--probes needs --scene synthetic")
+    folder = data.data_root(args.data_root) / "synthetic"
+    meta = json.loads((folder / synthetic.META_FILE).read_text())
+    scene_config = synthetic.SyntheticSceneConfig(
+        **{k: tuple(v) if isinstance(v, list) else v for k, v in meta["config"].items()}
+    )
+    results = {}
+    with tempfile.TemporaryDirectory() as root:
+        for probe in synthetic.PROBES[1:]:
+            out = Path(root) / probe
+            synthetic.make_scene(out, scene_config, meta["seed"], progress=False, probe=probe)
+            frames = data.open_scene(str(out)).split("test")
+            result = evaluate.evaluate_scene(params, frames, config, progress=False)
+            results[probe] = result["summary"]
+    return results
 
 
 def _finite(value):
@@ -190,6 +219,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--eval-every", type=int, default=0)
     parser.add_argument("--eval-frames", type=int, default=20)
     parser.add_argument("--diagnose-every", type=int, default=5)
+    parser.add_argument(
+        "--probes",
+        action="store_true",
+        help="synthetic scene: also test on new-view / new-light / seen probe splits",
+    )
     parser.add_argument("--table", action="store_true", help="print the rows of all results")
     args = parser.parse_args(argv)
     if args.table:

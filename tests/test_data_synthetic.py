@@ -174,3 +174,25 @@ def test_command_line_tools_write_and_check_a_scene(tmp_path):
     )
     assert missing.returncode == 2 and str(tmp_path / "nope") in missing.stderr
     assert "Traceback" not in missing.stderr
+
+
+def test_probes_swap_only_the_lighting_of_the_test_split(tmp_path, room_scene):
+    """new-view: the test path lit like sequence 1; new-light: sequence 1's frames lit like the
+    test path; seen: sequence 1's frames as they are. Poses never change."""
+    probes = {}
+    for probe in ("new-view", "new-light", "seen"):
+        make_scene(tmp_path / probe, TINY, seed=1, progress=False, probe=probe)
+        probes[probe] = tmp_path / probe
+    plain = open_scene(room_scene.name, room_scene.parent)
+    for probe, folder in probes.items():
+        test = open_scene(folder.name, folder.parent).split("test")
+        expected = plain.split("test") if probe == "new-view" else plain.split("train")
+        np.testing.assert_array_equal(test.cam_to_world, expected.cam_to_world[: len(test)])
+    test_frame, train_frame = "seq-03/frame-000001.color.png", "seq-01/frame-000005.color.png"
+    assert (probes["new-view"] / test_frame).read_bytes() != (room_scene / test_frame).read_bytes()
+    assert (probes["seen"] / train_frame).read_bytes() == (room_scene / train_frame).read_bytes()
+    relit = (probes["new-light"] / train_frame).read_bytes()
+    assert relit != (room_scene / train_frame).read_bytes()
+    assert (probes["new-light"] / "TestSplit.txt").read_text() == "sequence1\n"
+    with pytest.raises(ValueError, match="probe"):
+        make_scene(tmp_path / "bad", TINY, seed=1, progress=False, probe="new-pose")

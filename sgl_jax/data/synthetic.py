@@ -658,6 +658,23 @@ def sparse_model(
 
 
 LAYOUTS = ("7scenes", "colmap")
+PROBES = (None, "new-view", "new-light", "seen")
+
+
+def _probe_jobs(jobs: list[dict], probe: str) -> list[dict]:
+    """The frame jobs of a :func:`make_scene` probe (lighting swapped, poses untouched)."""
+    train_light = next(job["lights"] for job in jobs if job["sequence"] == 1)
+    test_light = next(job["lights"] for job in jobs if job["split"] == "test")
+    probed = []
+    for job in jobs:
+        if probe == "new-view" and job["split"] == "test":
+            job = dict(job, lights=train_light)
+        if probe == "new-light" and job["sequence"] == 1:
+            job = dict(job, lights=test_light)
+        probed.append(job)
+    return probed
+
+
 META_FILE = "scene.json"  # what make_scene wrote (config, seed), informational
 
 
@@ -669,6 +686,7 @@ def make_scene(
     progress: bool = True,
     layout: str = "7scenes",
     sparse: SparseConfig | None = None,
+    probe: str | None = None,
 ) -> dict:
     """Writes the scene to ``out``; returns stats (frames, seconds[, points, observations]).
 
@@ -677,21 +695,35 @@ def make_scene(
     colour frames as a depth-free COLMAP project, ``images/seq-0N/frame-NNNNNN.png``,
     ``sparse/0/{cameras,images,points3D}.txt`` (:func:`sparse_model` with ``sparse``) and
     ``test_list.txt`` (the test sequence). Both write ``scene.json`` (config and seed).
+
+    ``probe`` (7-Scenes layout) writes a test split that separates the causes of a net's test
+    error, for a net trained on the plain scene of the same config and seed:
+    ``"new-view"`` lights the test path like training sequence 1 (only the viewpoints are new),
+    ``"new-light"`` makes the test split sequence 1's training frames lit like the test
+    sequence (only the lighting is new), ``"seen"`` makes it those frames unchanged.
     """
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+    if probe not in PROBES:
+        raise ValueError(f"probe must be one of {PROBES}, got {probe!r}")
+    if probe is not None and layout != "7scenes":
+        raise ValueError(f"probe {probe!r} needs layout '7scenes', got {layout!r}")
     sparse = SparseConfig() if sparse is None else sparse
     config = PRESETS[config] if isinstance(config, str) else config
     out = Path(out)
     start = time.perf_counter()
     room = build_room(config, seed)
     jobs = _frame_jobs(config, seed)
+    if probe is not None:
+        jobs = _probe_jobs(jobs, probe)
     images = out / "images" if layout == "colmap" else out
     sequences = {"train": [], "test": []}
     for job in jobs:
         if job["sequence"] not in sequences[job["split"]]:
             sequences[job["split"]].append(job["sequence"])
         (images / f"seq-{job['sequence']:02d}").mkdir(parents=True, exist_ok=True)
+    if probe in ("new-light", "seen"):
+        sequences["test"] = [1]
     if layout == "7scenes":
         for which, numbers in sequences.items():
             (out / SPLIT_FILES[which]).write_text("".join(f"sequence{n}\n" for n in numbers))
@@ -723,7 +755,9 @@ def make_scene(
         ):
             future.result()
     render_seconds = time.perf_counter() - render_start
-    meta = dict(seed=seed, config=dataclasses.asdict(config), frames=len(jobs), layout=layout)
+    meta = dict(
+        seed=seed, config=dataclasses.asdict(config), frames=len(jobs), layout=layout, probe=probe
+    )
     stats = {}
     if layout == "colmap":
         names = [_frame_name(job) for job in jobs]
