@@ -143,6 +143,7 @@ class DataConfig:
     aug_scale_min: float = 2.0 / 3.0
     aug_scale_max: float = 3.0 / 2.0
     aug_rotation_deg: float = 30.0
+    aug_tilt_deg: float = 0.0  # pan and tilt of the camera, up to +- this each (a homography)
     aug_brightness: float = 0.1
     aug_contrast: float = 0.1
     aug_saturation: float = 0.1

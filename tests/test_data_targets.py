@@ -9,6 +9,7 @@ import pytest
 from sgl_jax import geometry
 from sgl_jax.config import DataConfig
 from sgl_jax.data import (
+    augment,
     augment_frame,
     mean_scene_coordinate,
     open_scene,
@@ -79,11 +80,12 @@ def test_patch_targets_jit_and_vmap_match_numpy():
         np.testing.assert_allclose(np.asarray(coords[i]), expected_coords, atol=1e-4)
 
 
+@pytest.mark.parametrize("tilt_deg", [0.0, 15.0])
 @pytest.mark.parametrize("seed", range(6))
-def test_augmented_targets_reproject_exactly(seed):
+def test_augmented_targets_reproject_exactly(seed, tilt_deg):
     depth, K, pose = _scene(seed, size=(64, 48))
     image = np.random.default_rng(seed).integers(0, 256, (48, 64, 3), dtype=np.uint8)
-    config = DataConfig(image_height=40, image_width=56)
+    config = DataConfig(image_height=40, image_width=56, aug_tilt_deg=tilt_deg)
     rng = np.random.default_rng(seed)
     out_image, out_depth, K_aug, pose_aug = augment_frame(
         image, depth, K, pose, (56, 40), config, rng
@@ -97,16 +99,21 @@ def test_augmented_targets_reproject_exactly(seed):
     np.testing.assert_allclose(projected, centres, atol=1e-3)
 
 
-def test_augmented_targets_stay_on_the_original_surface():
+@pytest.mark.parametrize("tilt_deg", [0.0, 15.0])
+def test_augmented_targets_stay_on_the_original_surface(tilt_deg):
     """Targets after augmentation lie on the source depth's surface: their projection into
-    the original camera lands on a source pixel whose depth matches."""
+    the original camera lands on a source pixel whose depth matches (with a pan or tilt the
+    new z-depth differs from the source's, so this checks its rescaling too)."""
     depth, K, pose = _scene(0, size=(64, 48))
     depth = np.full_like(depth, 2.0)
     depth[:, 32:] = 2.6
     image = np.zeros((48, 64, 3), np.uint8)
+    config = DataConfig(aug_tilt_deg=tilt_deg)
     _, out_depth, K_aug, pose_aug = augment_frame(
-        image, depth, K, pose, (64, 48), DataConfig(), np.random.default_rng(3)
+        image, depth, K, pose, (64, 48), config, np.random.default_rng(3)
     )
+    if tilt_deg:
+        assert not np.allclose(out_depth[out_depth > 0], np.round(out_depth[out_depth > 0], 1))
     coords, valid = patch_targets(out_depth, K_aug, pose_aug)
     camera = (coords[valid] - pose[:3, 3]) @ pose[:3, :3]
     pixels = camera @ K.T
@@ -120,16 +127,25 @@ def test_augmented_targets_stay_on_the_original_surface():
     )
 
 
-def test_image_warp_matches_inverse_mapping_with_remap():
+@pytest.mark.parametrize("tilt_deg", [0.0, 15.0])
+def test_image_warp_matches_inverse_mapping_with_remap(tilt_deg):
     rng = np.random.default_rng(1)
     image = cv2.GaussianBlur(rng.integers(0, 256, (48, 64, 3), dtype=np.uint8), (0, 0), 2)
     K = geometry.intrinsics(50.0, 50.0, 32.0, 24.0)
-    warp = sample_warp(rng, K, np.eye(4), (64, 48), (64, 48), DataConfig(aug_scale_min=1.2))
+    config = DataConfig(aug_scale_min=1.2, aug_tilt_deg=tilt_deg)
+    warp = sample_warp(rng, K, np.eye(4), (64, 48), (64, 48), config)
+    assert warp.is_affine == (tilt_deg == 0)
     warped = warp_image(image, warp).astype(np.float32)
-    # independent inverse map in continuous coordinates: source = A^-1 (p' ) at pixel centres
-    A = np.vstack([warp.affine, [0, 0, 1]])
+    # independent inverse map in continuous coordinates: the source ray of each output pixel
+    # centre, K R^T K'^-1 p', projected
     ys, xs = np.mgrid[0:48, 0:64] + 0.5
-    source = np.linalg.inv(A) @ np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)])
+    rays = (
+        warp.rotation.T
+        @ np.linalg.inv(warp.K)
+        @ np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)])
+    )
+    source = K @ rays
+    source = source / source[2]
     map_x = (source[0] - 0.5).reshape(48, 64).astype(np.float32)
     map_y = (source[1] - 0.5).reshape(48, 64).astype(np.float32)
     expected = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR).astype(np.float32)
@@ -187,3 +203,17 @@ def test_mean_scene_coordinate_matches_all_valid_points(tmp_path):
         points.append(camera @ frame.cam_to_world[:3, :3].T + frame.cam_to_world[:3, 3])
     expected = np.concatenate(points).mean(axis=0)
     np.testing.assert_allclose(mean_scene_coordinate(frames), expected, atol=1e-5)
+
+
+def test_warp_pixels_follow_a_tilted_warp():
+    """SfM observations move with the image: warp_pixels (from the two poses) equals OpenCV's
+    perspectiveTransform with the warp's homography."""
+    rng = np.random.default_rng(5)
+    K = geometry.intrinsics(50.0, 52.0, 31.0, 25.0)
+    pose = np.eye(4)
+    pose[:3, 3] = [0.3, -0.2, 1.0]
+    warp = sample_warp(rng, K, pose, (64, 48), (56, 40), DataConfig(aug_tilt_deg=20.0))
+    pixels = rng.uniform([0, 0], [64, 48], (50, 2))
+    moved = augment.warp_pixels(pixels, K, pose, warp.K, warp.cam_to_world)
+    expected = cv2.perspectiveTransform(pixels[None], warp.homography)[0]
+    np.testing.assert_allclose(moved, expected, atol=1e-3)

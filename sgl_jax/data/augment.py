@@ -1,12 +1,14 @@
-"""Augmentation: random scale, in-plane rotation and colour jitter with consistent geometry.
+"""Augmentation: random scale, camera rotation and colour jitter with consistent geometry.
 
-A scale s and an in-plane rotation theta make a new pinhole camera: the same centre, rotated
-by theta about its optical axis (pose ``cam_to_world @ Rz^T``), with focals scaled by s and
-the principal point where the source image centre lands (plus a random crop offset). The image
-map is then the affine ``p' = K' Rz K^-1 p`` (pixel-centre coordinates). Depth is warped with
-nearest sampling (z-depth is unchanged by a rotation about the optical axis), and targets are
-recomputed from it with the new K and pose, so every target reprojects exactly onto its pixel
-centre. The output has a fixed size (crop/pad; padding is invalid).
+A scale s and a rotation of the camera about its own centre (in-plane by theta about the
+optical axis, optionally panned and tilted too) make a new pinhole camera: the same centre,
+rotated by R (camera-to-world ``cam_to_world @ R^T``), with focals scaled by s and the
+principal point where the source image centre lands (plus a random crop offset). The image
+map is the homography ``p' = K' R K^-1 p`` (pixel-centre coordinates), an affine map when R
+only rolls about the optical axis. Depth is warped with nearest sampling and rescaled to the
+new camera's z (unchanged by a roll: z' = z / (R^T K'^-1 p')_z), and targets are recomputed
+from it with the new K and pose, so every target reprojects exactly onto its pixel centre.
+The output has a fixed size (crop/pad; padding is invalid).
 """
 
 from __future__ import annotations
@@ -22,14 +24,36 @@ from sgl_jax.geometry import PIXEL_CENTER_OFFSET, intrinsics
 
 @dataclasses.dataclass(frozen=True)
 class Warp:
-    """A camera change: ``affine`` [2, 3] maps source to output pixel coordinates (centre
-    convention); ``K`` [3, 3] and ``cam_to_world`` [4, 4] float64 describe the new camera."""
+    """A camera change: ``homography`` [3, 3] maps source to output pixel coordinates (centre
+    convention); ``rotation`` [3, 3] takes source-camera to new-camera coordinates; ``K``
+    [3, 3] and ``cam_to_world`` [4, 4] float64 describe the new camera."""
 
-    affine: np.ndarray
+    homography: np.ndarray
+    rotation: np.ndarray
     K: np.ndarray
     cam_to_world: np.ndarray
     scale: float
     size: tuple[int, int]
+
+    @property
+    def is_affine(self) -> bool:
+        """True when the camera only rolls about its optical axis (z unchanged)."""
+        return bool(np.allclose(self.homography[2], [0.0, 0.0, 1.0], atol=1e-12))
+
+    @property
+    def affine(self) -> np.ndarray:
+        """[2, 3]: the homography of a roll-only warp (ValueError for a pan or tilt)."""
+        if not self.is_affine:
+            raise ValueError("a panned or tilted warp is not affine; use Warp.homography")
+        return self.homography[:2] / self.homography[2, 2]
+
+
+def _axis_rotation(axis: int, angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    i, j = [k for k in range(3) if k != axis]
+    R = np.eye(3)
+    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+    return R
 
 
 def output_size(config: DataConfig, patch_size: int = 8) -> tuple[int, int]:
@@ -52,37 +76,66 @@ def sample_warp(
     """The camera change for one frame; ``rng=None`` gives the plain resize + centre crop.
 
     The base scale fills the output with the source (aspect kept); augmentation multiplies it
-    by a log-uniform factor in [aug_scale_min, aug_scale_max], rotates by up to
-    +-aug_rotation_deg and shifts the crop uniformly within the overhang.
+    by a log-uniform factor in [aug_scale_min, aug_scale_max], rolls the camera by up to
+    +-aug_rotation_deg, pans and tilts it by up to +-aug_tilt_deg each (0: no draw, so the
+    random stream of roll-only configs is unchanged) and shifts the crop uniformly within
+    the overhang.
     """
     base = max(out_size[0] / in_size[0], out_size[1] / in_size[1])
     scale, theta, shift = base, 0.0, np.zeros(2)
+    pan = tilt = 0.0
     if rng is not None:
         low, high = np.log(config.aug_scale_min), np.log(config.aug_scale_max)
         scale = base * float(np.exp(rng.uniform(low, high)))
         theta = float(np.radians(rng.uniform(-config.aug_rotation_deg, config.aug_rotation_deg)))
         overhang = np.maximum(scale * np.asarray(in_size, float) - np.asarray(out_size, float), 0)
         shift = rng.uniform(-0.5, 0.5, size=2) * overhang
-    c, s = np.cos(theta), np.sin(theta)
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        if config.aug_tilt_deg > 0:
+            pan, tilt = np.radians(rng.uniform(-config.aug_tilt_deg, config.aug_tilt_deg, 2))
     if K[0, 1] != 0:
         raise ValueError("augmentation needs K without skew (K[0, 1] == 0)")
-    # p' = K' Rz K^-1 p = M (p - c) + c' with M = diag(s fx, s fy) Rot(theta) diag(1/fx, 1/fy)
-    M = np.array([[scale * c, -scale * s * fx / fy], [scale * s * fy / fx, scale * c]])
-    source_centre = np.asarray(in_size, float) / 2.0
-    new_centre = np.asarray(out_size, float) / 2.0 + shift - M @ (source_centre - [cx, cy])
-    affine = np.concatenate([M, (new_centre - M @ [cx, cy])[:, None]], axis=1)
-    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    new_pose = cam_to_world.copy()
-    new_pose[:3, :3] = cam_to_world[:3, :3] @ Rz.T
+    # Roll about the new optical axis after the pan (about y) and tilt (about x).
+    rotation = _axis_rotation(2, theta) @ _axis_rotation(1, pan) @ _axis_rotation(0, tilt)
+    fx, fy = K[0, 0], K[1, 1]
+    # p' = K' R K^-1 p; K' = diag(s fx, s fy) plus the principal point that puts the source
+    # image centre at the output centre + shift.
+    focal = np.diag([scale * fx, scale * fy, 1.0])
+    centre_ray = rotation @ np.linalg.inv(K) @ [in_size[0] / 2.0, in_size[1] / 2.0, 1.0]
+    landed = (focal @ centre_ray)[:2] / centre_ray[2]
+    new_centre = np.asarray(out_size, float) / 2.0 + shift - landed
     new_K = intrinsics(scale * fx, scale * fy, new_centre[0], new_centre[1])
-    return Warp(affine=affine, K=new_K, cam_to_world=new_pose, scale=scale, size=tuple(out_size))
+    homography = new_K @ rotation @ np.linalg.inv(K)
+    homography /= homography[2, 2]
+    new_pose = cam_to_world.copy()
+    new_pose[:3, :3] = cam_to_world[:3, :3] @ rotation.T
+    return Warp(
+        homography=homography,
+        rotation=rotation,
+        K=new_K,
+        cam_to_world=new_pose,
+        scale=scale,
+        size=tuple(out_size),
+    )
 
 
-def _index_affine(affine: np.ndarray) -> np.ndarray:
-    """The affine in OpenCV's convention, where pixel (i, j) has its centre at (i, j)."""
-    shift = PIXEL_CENTER_OFFSET * (affine[:, :2].sum(axis=1) - 1.0)
-    return np.concatenate([affine[:, :2], (affine[:, 2] + shift)[:, None]], axis=1)
+def _index_homography(homography: np.ndarray) -> np.ndarray:
+    """The homography in OpenCV's convention, where pixel (i, j) has its centre at (i, j)."""
+    to_centres = np.array(
+        [[1.0, 0.0, PIXEL_CENTER_OFFSET], [0.0, 1.0, PIXEL_CENTER_OFFSET], [0, 0, 1]]
+    )
+    from_centres = np.linalg.inv(to_centres)
+    return from_centres @ homography @ to_centres
+
+
+def _warp(array: np.ndarray, warp: Warp, flags: int) -> np.ndarray:
+    matrix = _index_homography(warp.homography)
+    if warp.is_affine:  # the roll-only warps take OpenCV's affine path, as they always did
+        return cv2.warpAffine(
+            array, matrix[:2], warp.size, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+        )
+    return cv2.warpPerspective(
+        array, matrix, warp.size, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+    )
 
 
 def warp_image(image: np.ndarray, warp: Warp) -> np.ndarray:
@@ -91,26 +144,20 @@ def warp_image(image: np.ndarray, warp: Warp) -> np.ndarray:
         # Gaussian prefilter so that shrinking does not alias (sigma of the lost bandwidth)
         sigma = 0.5 * np.sqrt(1.0 / warp.scale**2 - 1.0)
         image = cv2.GaussianBlur(image, (0, 0), sigmaX=sigma)
-    return cv2.warpAffine(
-        image,
-        _index_affine(warp.affine),
-        warp.size,
-        flags=cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_CONSTANT,
-        borderValue=0,
-    )
+    return _warp(image, warp, cv2.INTER_LINEAR)
 
 
 def warp_depth(depth: np.ndarray, warp: Warp) -> np.ndarray:
-    """[H, W] float32 -> [H', W'] float32 with nearest sampling; outside is 0 (invalid)."""
-    return cv2.warpAffine(
-        depth,
-        _index_affine(warp.affine),
-        warp.size,
-        flags=cv2.INTER_NEAREST,
-        borderMode=cv2.BORDER_CONSTANT,
-        borderValue=0,
-    )
+    """[H, W] float32 -> [H', W'] float32 z-depth of the new camera, nearest sampling; outside
+    is 0 (invalid). A pan or tilt changes z: z' = z / (R^T K'^-1 p')_z at output pixel p'."""
+    warped = _warp(depth, warp, cv2.INTER_NEAREST)
+    if warp.is_affine:
+        return warped
+    width, height = warp.size
+    ys, xs = np.mgrid[0:height, 0:width] + PIXEL_CENTER_OFFSET
+    pixels = np.stack([xs, ys, np.ones_like(xs)], axis=-1)
+    source_z = pixels @ (warp.rotation.T @ np.linalg.inv(warp.K))[2]
+    return (warped / source_z).astype(np.float32)
 
 
 def warp_pixels(
@@ -121,13 +168,14 @@ def warp_pixels(
     new_cam_to_world: np.ndarray,
 ) -> np.ndarray:
     """Pixels [M, 2] (x, y) moved from camera (K, cam_to_world) to the augmented camera of the
-    same centre (new_K, new_cam_to_world): ``p' = K' R'^T R K^-1 p``, the affine of
-    :func:`sample_warp` (the rotation is about the optical axis, so z stays 1)."""
+    same centre (new_K, new_cam_to_world): ``p' = K' R'^T R K^-1 p``, the homography of
+    :func:`sample_warp`."""
     rotation = np.asarray(new_cam_to_world)[:3, :3].T @ np.asarray(cam_to_world)[:3, :3]
     H = np.asarray(new_K, np.float64) @ rotation @ np.linalg.inv(np.asarray(K, np.float64))
     points = np.asarray(pixels, np.float64).reshape(-1, 2)
     moved = points @ H[:2, :2].T + H[:2, 2]
-    return moved.astype(np.float32)
+    depth = points @ H[2, :2] + H[2, 2]
+    return (moved / depth[:, None]).astype(np.float32)
 
 
 def jitter_colors(image: np.ndarray, rng: np.random.Generator, config: DataConfig) -> np.ndarray:
