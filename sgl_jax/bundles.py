@@ -149,23 +149,57 @@ def mutual_nearest_neighbours(
     mutual: indices qa [m] into a, tb [m] into b and Lowe ratio [m] float32 (best / second-best
     distance of a's row).
 
-    Two float32 matmuls of augmented descriptors give ``a . b - |b|^2 / 2`` (and its
-    transpose), whose row maxima are the nearest neighbours; with integer descriptors (SIFT's
-    uint8) every value is exact, so the result equals brute force.
+    One float32 matrix product of augmented descriptors gives ``s = 2 a . b - |a|^2 - |b|^2
+    = -d^2`` for every pair; its row maxima are a's nearest neighbours, its column maxima b's
+    (the first index wins ties, as ``np.argmax``). With integer descriptors (SIFT's uint8,
+    |d|^2 about 2^18) every value is an integer below 2^24, exact in float32, so the result
+    equals brute force. The product is
+    ``cv2.gemm`` (single-threaded, so pairs on a thread pool do not contend for BLAS
+    threads) and the column arg-maxima come from the column maxima (a contiguous pass)
+    instead of a strided ``argmax`` over axis 0.
     """
+    a = np.asarray(desc_a, np.float32)
+    b = np.asarray(desc_b, np.float32)
+    norm_a, norm_b = np.sum(a * a, 1), np.sum(b * b, 1)
+    ones_a, ones_b = np.ones((len(a), 1), np.float32), np.ones((len(b), 1), np.float32)
+    lhs = np.ascontiguousarray(np.c_[2 * a, -norm_a, ones_a])
+    rhs = np.ascontiguousarray(np.c_[b, ones_b, -norm_b])
+    scores = cv2.gemm(lhs, rhs, 1.0, None, 0.0, flags=cv2.GEMM_2_T)  # [Fa, Fb] = -d^2
+    rows = np.arange(len(a))
+    best = np.argmax(scores, 1)
+    top = scores[rows, best]
+    # b's nearest neighbour in a: the row holding its column maximum, the first where tied.
+    column_max = np.max(scores, 0)
+    tied = np.count_nonzero(scores == column_max, axis=0) > 1
+    back = np.full(len(b), -1)
+    unique = (top == column_max[best]) & ~tied[best]
+    back[best[unique]] = rows[unique]
+    if tied.any():
+        back[tied] = np.argmax(scores[:, tied], 0)
+    d1 = -top
+    scores[rows, best] = -np.inf
+    d2 = -np.max(scores, 1)
+    # Exact for integer descriptors; the clip only guards float descriptors against rounding.
+    ratio = np.sqrt(np.maximum(d1, 0) / np.maximum(d2, 1e-12)).astype(np.float32)
+    mutual = back[best] == rows
+    return rows[mutual], best[mutual], ratio[mutual]
+
+
+def _mutual_nearest_neighbours_reference(
+    desc_a: np.ndarray, desc_b: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`mutual_nearest_neighbours` by two NumPy products and arg-maxima (for tests)."""
     a = np.asarray(desc_a, np.float32)
     b = np.asarray(desc_b, np.float32)
     half_a, half_b = 0.5 * np.sum(a * a, 1), 0.5 * np.sum(b * b, 1)
     ones_a, ones_b = np.ones((len(a), 1), np.float32), np.ones((len(b), 1), np.float32)
-    # forward[i, j] = a_i . b_j - |b_j|^2 / 2 = (|a_i|^2 - d_ij^2) / 2.
-    forward = np.c_[a, ones_a] @ np.c_[b, -half_b].T
+    forward = np.c_[a, ones_a] @ np.c_[b, -half_b].T  # (|a_i|^2 - d_ij^2) / 2
     backward = np.c_[b, ones_b] @ np.c_[a, -half_a].T
     rows = np.arange(len(a))
     best = np.argmax(forward, 1)
     d1 = half_a - forward[rows, best]
     forward[rows, best] = -np.inf
     d2 = half_a - np.max(forward, 1)
-    # Exact for integer descriptors; the clip only guards float descriptors against rounding.
     ratio = np.sqrt(np.maximum(d1, 0) / np.maximum(d2, 1e-12)).astype(np.float32)
     mutual = np.argmax(backward, 1)[best] == rows
     return rows[mutual], best[mutual], ratio[mutual]

@@ -99,10 +99,54 @@ def _cell_medians(
 
 
 def depth_map_grid(depth: np.ndarray, grid_hw: tuple[int, int]) -> np.ndarray:
-    """Cell medians ``[gy, gx]`` float32 of a depth map ``[H, W]`` (0 = invalid ignored)."""
+    """Cell medians ``[gy, gx]`` float32 of a depth map ``[H, W]`` (0 = invalid ignored).
+
+    A pixel belongs to the cell of its centre (as :func:`_cell_medians` assigns points), so
+    each cell is a block of whole rows and columns: the blocks are gathered and sorted row by
+    row (no sort of the whole map and no JAX op per pixel: ~10x less CPU at 640x480), giving
+    the same values as ``_cell_medians`` of the valid pixels' centres.
+    """
     depth = np.asarray(depth, np.float32)
     if depth.ndim != 2:
         raise ValueError(f"depth must have shape [H, W], got {depth.shape}")
+    height, width = depth.shape
+    index = _grid_gather_index(height, width, tuple(grid_hw))
+    # Invalid pixels and the padding (the extra last entry) sort last in their row.
+    flat = np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(np.inf)).ravel()
+    flat = np.r_[flat, np.float32(np.inf)]
+    values = np.sort(flat[index], axis=1)
+    n = np.isfinite(values).sum(1)[:, None]
+    low = np.take_along_axis(values, np.maximum(n - 1, 0) // 2, 1)
+    high = np.take_along_axis(values, np.minimum(n // 2, values.shape[1] - 1), 1)
+    return np.where(n > 0, (low + high) / 2, 0).astype(np.float32).reshape(grid_hw)
+
+
+@functools.lru_cache(maxsize=8)
+def _grid_gather_index(height: int, width: int, grid_hw: tuple[int, int]) -> np.ndarray:
+    """[cells, largest block] flat pixel indices of each grid cell's block of an [H, W] map
+    (cells row-major; each pixel in the cell of its centre, as :func:`_cell_of` puts it),
+    padded with H * W."""
+    centres = np.arange(max(height, width)) + geometry.PIXEL_CENTER_OFFSET
+    row_cells, col_cells = _cell_of(centres[:width], centres[:height], height, width, grid_hw)
+    rows = _block_indices(np.searchsorted(np.asarray(row_cells), np.arange(grid_hw[0] + 1)))
+    cols = _block_indices(np.searchsorted(np.asarray(col_cells), np.arange(grid_hw[1] + 1)))
+    index = rows[:, None, :, None] * width + cols[None, :, None, :]
+    index[(rows[:, None, :, None] < 0) | (cols[None, :, None, :] < 0)] = height * width
+    index = index.reshape(grid_hw[0] * grid_hw[1], -1)
+    index.flags.writeable = False
+    return index
+
+
+def _block_indices(starts: np.ndarray) -> np.ndarray:
+    """[cells, largest] indices of each cell's range ``starts[c]:starts[c + 1]``, -1-padded."""
+    sizes = np.diff(starts)
+    offsets = np.arange(max(int(sizes.max(initial=0)), 1))
+    return np.where(offsets < sizes[:, None], starts[:-1, None] + offsets, -1)
+
+
+def _depth_map_grid_reference(depth: np.ndarray, grid_hw: tuple[int, int]) -> np.ndarray:
+    """:func:`depth_map_grid` by :func:`_cell_medians` of every valid pixel (for tests)."""
+    depth = np.asarray(depth, np.float32)
     valid = np.isfinite(depth) & (depth > 0)
     rows, cols = np.nonzero(valid)
     pixels = np.stack([cols, rows], -1).astype(np.float64) + geometry.PIXEL_CENTER_OFFSET

@@ -180,6 +180,25 @@ def test_sparse_depth_grid_matches_depth_map(frames):
     assert views.median_depth[1] == pytest.approx(np.median(sparse), rel=1e-6)
 
 
+@pytest.mark.parametrize(
+    "shape, grid",
+    [((480, 640), (12, 16)), ((48, 64), (6, 8)), ((77, 101), (7, 11)), ((3, 5), (6, 8))],
+)
+def test_depth_map_grid_equals_per_pixel_medians(shape, grid):
+    # The block-wise medians against the per-pixel sort (the retrieval's original
+    # computation), with invalid pixels (0, NaN), cells without depth, equal and unequal cells
+    # and more cells than pixels.
+    rng = np.random.default_rng(shape[0])
+    depth = rng.uniform(0.5, 5.0, shape).astype(np.float32)
+    depth[rng.random(shape) < 0.4] = 0.0
+    depth[rng.random(shape) < 0.05] = np.nan
+    depth[: shape[0] // 2, : shape[1] // 3] = 0.0  # whole cells without depth
+    got = retrieval.depth_map_grid(depth, grid)
+    assert got.dtype == np.float32 and got.shape == grid
+    np.testing.assert_array_equal(got, retrieval._depth_map_grid_reference(depth, grid))
+    assert (got == 0).any() and (got > 0).any()
+
+
 def test_matches_agree_with_homography(frames):
     config = BundleConfig()
     features = [bundles.sift_features(frames[i].image, config) for i in (0, 1)]
@@ -214,6 +233,31 @@ def test_mutual_nearest_neighbours_equal_brute_force():
     np.testing.assert_array_equal(tb, best[mutual])
     np.testing.assert_allclose(ratio, ref_ratio[mutual], rtol=1e-6)
     assert set(range(120)) <= set(qa[tb == qa].tolist())  # every planted match is found
+
+
+def test_mutual_nearest_neighbours_equal_the_two_product_reference():
+    # One product and column maxima against two products and arg-maxima, with tied rows and
+    # columns (duplicated descriptors: the first index wins, as np.argmax) and float input.
+    rng = np.random.default_rng(6)
+    desc_a = rng.integers(0, 256, (400, 128)).astype(np.uint8)
+    noisy = np.clip(desc_a[:150].astype(int) + rng.integers(-25, 26, (150, 128)), 0, 255)
+    desc_b = np.r_[noisy, rng.integers(0, 256, (250, 128))].astype(np.uint8)
+    tied_a = np.r_[desc_a, desc_a[:30]]  # rows 400..429 repeat rows 0..29
+    tied_b = np.r_[desc_b[:20], desc_b]  # columns 0..19 repeat columns 20..39
+    for a, b in [(desc_a, desc_b), (tied_a, desc_b), (desc_a, tied_b), (tied_a, tied_b)]:
+        for got, want in zip(
+            bundles.mutual_nearest_neighbours(a, b),
+            bundles._mutual_nearest_neighbours_reference(a, b),
+            strict=True,
+        ):
+            np.testing.assert_array_equal(got, want)
+    qa, _, _ = bundles.mutual_nearest_neighbours(tied_a, desc_b)
+    assert not set(range(400, 430)) & set(qa.tolist())  # a tie goes to the first row
+    floats = desc_a.astype(np.float32) / 7.0
+    got = bundles.mutual_nearest_neighbours(floats, desc_b.astype(np.float32) / 7.0)
+    want = bundles._mutual_nearest_neighbours_reference(floats, desc_b.astype(np.float32) / 7.0)
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_allclose(got[2], want[2], rtol=1e-5)
 
 
 def test_sift_scale_reports_pixels_of_the_given_image(frames):

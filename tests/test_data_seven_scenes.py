@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from sgl_jax.data import DataError, check_scene, find_scene, open_scene
+from sgl_jax.data import DataError, check_scene, find_scene, open_scene, seven_scenes
 from sgl_jax.data.check import cross_view_distances, neighbour_pairs, sequence_of
 from sgl_jax.data.records import read_depth_mm, read_pose
 from sgl_jax.data.seven_scenes import camera_intrinsics, register_depth
@@ -116,6 +116,40 @@ def test_registration_keeps_the_nearest_depth():
                 expected[v, u] = depth[y, x] if current == 0 else min(current, depth[y, x])
     np.testing.assert_array_equal(registered, expected)
     assert (registered == 3.0).any() and (registered == 1.0).any()
+
+
+@pytest.mark.parametrize("size", [(640, 480), (64, 48), (101, 77)])
+def test_separable_registration_equals_the_per_pixel_splat(size):
+    # The fast path (blocks of depth pixels by row and column) against the general z-buffer,
+    # on random depth with holes, occlusion edges and 0 / NaN pixels, at the real size too.
+    rng = np.random.default_rng(size[0])
+    K_depth, K_color = camera_intrinsics(size, 585.0), camera_intrinsics(size, 525.0)
+    depth = rng.uniform(0.5, 4.0, (size[1], size[0])).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.3] = 0.0
+    depth[:, size[0] // 3] = 0.4  # a near column: must win its colour pixels
+    registered = register_depth(depth, K_depth, K_color, size)
+    reference = seven_scenes._register_splat(depth, K_depth, K_color, size)
+    assert registered.dtype == np.float32
+    np.testing.assert_array_equal(registered, reference)
+    # Intrinsics that do not separate (skew) or mirror take the general path, same result.
+    skewed = K_depth.copy()
+    skewed[0, 1] = 3.0
+    np.testing.assert_array_equal(
+        register_depth(depth, skewed, K_color, size),
+        seven_scenes._register_splat(depth, skewed, K_color, size),
+    )
+    mirrored = K_color * np.array([[-1.0], [1.0], [1.0]])
+    mirrored[0, 2] = size[0] - K_color[0, 2]
+    np.testing.assert_array_equal(
+        register_depth(depth, K_depth, mirrored, size),
+        seven_scenes._register_splat(depth, K_depth, mirrored, size),
+    )
+    # A colour image smaller than the depth's footprint: depth pixels outside are dropped.
+    small = (size[0] // 2, size[1] // 2)
+    np.testing.assert_array_equal(
+        register_depth(depth, K_depth, K_color, small),
+        seven_scenes._register_splat(depth, K_depth, K_color, small),
+    )
 
 
 def test_depth_zero_and_65535_are_invalid(tmp_path):

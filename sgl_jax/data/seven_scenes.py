@@ -54,7 +54,70 @@ def register_depth(
     Both cameras share centre and orientation (7-Scenes' convention); each valid depth pixel
     centre is back-projected with ``K_depth``, projected with ``K_color`` and written to the
     colour pixel containing it; where several land in one pixel the nearest depth wins.
+
+    With both intrinsics free of skew (the 7-Scenes cameras) a depth pixel's colour pixel does
+    not depend on its depth and its column depends on its column alone (its row on its row),
+    so the z-buffer is a minimum over fixed, contiguous blocks of depth pixels: two
+    ``np.minimum.reduceat`` passes (:func:`_register_separable`, the same result as the
+    general per-pixel splat, about 10x faster). Other intrinsics take the general path.
     """
+    if _separable(K_depth) and _separable(K_color):
+        return _register_separable(depth, K_depth, K_color, color_size)
+    return _register_splat(depth, K_depth, K_color, color_size)
+
+
+def _separable(K: np.ndarray) -> bool:
+    """Whether K is an upper-triangular pinhole without skew (x from u only, y from v only)."""
+    K = np.asarray(K, np.float64)
+    return K[0, 1] == 0 and K[1, 0] == 0 and np.array_equal(K[2], [0.0, 0.0, 1.0])
+
+
+def _target_cells(K_depth: np.ndarray, K_color: np.ndarray, axis: int, count: int) -> np.ndarray:
+    """Colour column (axis 0) or row (axis 1) [count] int64 of each depth column or row centre:
+    the general path's projection of a unit-depth point, whose depth cancels."""
+    centres = np.arange(count) + PIXEL_CENTER_OFFSET
+    Kd = np.linalg.inv(K_depth)
+    ray = Kd[axis, axis] * centres + Kd[axis, 2]  # the ray's x (or y) at z = 1
+    return np.floor(K_color[axis, axis] * ray + K_color[axis, 2]).astype(np.int64)
+
+
+def _block_min(values: np.ndarray, targets: np.ndarray, size: int, axis: int) -> np.ndarray:
+    """Minimum of ``values`` along ``axis`` over the slices sharing a target index (targets
+    non-decreasing along that axis), placed at those indices of a length-``size`` axis; slices
+    whose target lies outside ``[0, size)`` are dropped and targets receiving none hold +inf."""
+    inside = np.flatnonzero((targets >= 0) & (targets < size))
+    shape = list(values.shape)
+    shape[axis] = size
+    out = np.full(shape, np.inf, values.dtype)
+    if not len(inside):
+        return out
+    values = np.take(values, inside, axis=axis)
+    targets = targets[inside]
+    starts = np.flatnonzero(np.r_[True, targets[1:] != targets[:-1]])
+    index = [slice(None)] * values.ndim
+    index[axis] = targets[starts]
+    out[tuple(index)] = np.minimum.reduceat(values, starts, axis=axis)
+    return out
+
+
+def _register_separable(
+    depth: np.ndarray, K_depth: np.ndarray, K_color: np.ndarray, color_size: tuple[int, int]
+) -> np.ndarray:
+    """:func:`register_depth` for skew-free intrinsics, by a minimum over rows then columns."""
+    width, height = color_size
+    cols = _target_cells(K_depth, K_color, 0, depth.shape[1])
+    rows = _target_cells(K_depth, K_color, 1, depth.shape[0])
+    if np.any(np.diff(cols) < 0) or np.any(np.diff(rows) < 0):  # a mirrored camera
+        return _register_splat(depth, K_depth, K_color, color_size)
+    z = np.where(depth > 0, depth, np.inf).astype(np.float32)
+    out = _block_min(_block_min(z, cols, width, 1), rows, height, 0)
+    return np.where(np.isinf(out), 0.0, out).astype(np.float32)
+
+
+def _register_splat(
+    depth: np.ndarray, K_depth: np.ndarray, K_color: np.ndarray, color_size: tuple[int, int]
+) -> np.ndarray:
+    """:func:`register_depth` for any intrinsics: every depth pixel projected and z-buffered."""
     rows, cols = np.nonzero(depth > 0)
     z = depth[rows, cols].astype(np.float64)
     u, v = cols + PIXEL_CENTER_OFFSET, rows + PIXEL_CENTER_OFFSET
