@@ -209,6 +209,28 @@ def test_bundle_prep_case_on_real_frames(shared_7scenes, monkeypatch):
     assert row["patch_transfer_px_median"] < row["raw_transfer_px_median"]
 
 
+def test_bundle_phases_on_the_dev_scene(shared_7scenes, monkeypatch, tmp_path):
+    # The per-phase profile on the first frames of the dev scene: both phases timed, the
+    # module's patching undone, the JSON written; a missing scene stops it loudly.
+    from benchmarks import bundle_phases
+    from sgl_jax import bundles
+
+    if not (shared_7scenes / cases.BUNDLE_SCENE).is_dir():
+        pytest.skip(f"{cases.BUNDLE_SCENE} not found at {shared_7scenes}")
+    monkeypatch.setattr(bundle_phases, "shared_7scenes", lambda: shared_7scenes)
+    scan, match = bundles.scan_frames, bundles.compute_matches
+    out = tmp_path / "phases.json"
+    result = bundle_phases.main(["5", "--json", str(out)])
+    assert bundles.scan_frames is scan and bundles.compute_matches is match
+    assert result["N"] == 5 and result["pairs"] >= 4 and set(result["phases"]) == {"scan", "match"}
+    assert result["ub_pairs_per_s"] == pytest.approx(2e3 / result["cpu_ms_per_pair"])
+    assert result["matches_med"] >= 100 and 0 < result["patch_med"] <= result["matches_med"]
+    assert json.loads(out.read_text())["result"]["pairs"] == result["pairs"]
+    monkeypatch.setattr(bundle_phases, "shared_7scenes", lambda: tmp_path)
+    with pytest.raises(SystemExit, match="not found"):
+        bundle_phases.main(["5"])
+
+
 def test_gpu_train_summary_from_metrics(tmp_path):
     rows = [
         {"event": "train", "step": 10, "wall_s": 5.0, "loss": 2.0, "steps_per_second": 2.0},
