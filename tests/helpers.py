@@ -1,6 +1,7 @@
 """Shared test helpers (not tests): the tiny configs, tiny on-disk scenes in the real 7-Scenes
-and Cambridge layouts, and a tiny COLMAP reconstruction; everything is written into the folder
-it is given (a tmp_path).
+and Cambridge layouts, and a tiny COLMAP reconstruction (everything is written into the folder
+it is given, a tmp_path); the small loss problems with NumPy references that the loss tests
+share; where the paper's tables are and how to read them.
 
 Session-scoped fixtures built from these (the rendered tiny scene, the tiny run config) are in
 ``tests/conftest.py``; scripts that tests run in a fresh interpreter are in ``tests/scripts/``.
@@ -9,6 +10,7 @@ Import as ``from helpers import ...`` (pytest puts ``tests/`` on ``sys.path``).
 
 from __future__ import annotations
 
+import re
 import struct
 import subprocess
 import sys
@@ -18,7 +20,14 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from sgl_jax.config import BundleConfig, Config, DataConfig, ModelConfig, TrainConfig
+from sgl_jax.config import (
+    BundleConfig,
+    Config,
+    DataConfig,
+    LossConfig,
+    ModelConfig,
+    TrainConfig,
+)
 from sgl_jax.data import colmap
 from sgl_jax.data.synthetic import SyntheticSceneConfig, format_pose
 
@@ -306,3 +315,106 @@ def write_cambridge(
     return dict(
         R=np.array(Rs), c=np.array(centres), focal=np.array(focals), points=points, names=names
     )
+
+
+# ---------------------------------------------------------------- loss test problems
+
+# The loss tests' grid of patches (the image is 24 x 32 px) and their LossConfig.
+LOSS_H, LOSS_W = LOSS_GRID = (3, 4)
+LOSS_CFG = LossConfig(
+    coord_clamp_m=0.5,
+    repro_clamp_px=20.0,
+    repro_soft_clamp_px=3.0,
+    sigma_px=4.0,
+    coord_target="nearest",  # the NumPy references below are of the nearest-target rule
+)
+
+
+def random_rotation(rng, max_angle):
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    angle = rng.uniform(0, max_angle)
+    Kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * Kx + (1 - np.cos(angle)) * Kx @ Kx
+
+
+def loss_camera(rng):
+    K = np.array([[30.0, 0.0, 15.3], [0.0, 33.0, 11.7], [0.0, 0.0, 1.0]])
+    R = random_rotation(rng, 0.5)
+    t = rng.normal(size=3)
+    c2w = np.eye(4)
+    c2w[:3, :3] = R.T
+    c2w[:3, 3] = -R.T @ t
+    return K, R, t, c2w
+
+
+def pixel_centres_np():
+    centres = np.zeros((LOSS_H, LOSS_W, 64, 2))
+    for v in range(LOSS_H):
+        for u in range(LOSS_W):
+            for k in range(64):
+                centres[v, u, k] = (8 * u + k % 8 + 0.5, 8 * v + k // 8 + 0.5)
+    return centres
+
+
+def project_np(K, R, t, X):
+    x = R @ X + t
+    return (K @ (x / max(x[2], 1e-6)))[:2], x
+
+
+def scene_points(rng, K, R, t, noise_px, depth_range=(1.0, 4.0)):
+    """World points that reproject near (noise_px) the centre of their patch."""
+    pts = np.zeros((LOSS_H, LOSS_W, 3))
+    for v in range(LOSS_H):
+        for u in range(LOSS_W):
+            pix = np.array([8 * u + 4.0, 8 * v + 4.0]) + rng.normal(scale=noise_px, size=2)
+            z = rng.uniform(*depth_range)
+            x_cam = np.linalg.inv(K) @ np.array([pix[0], pix[1], 1.0]) * z
+            pts[v, u] = R.T @ (x_cam - t)
+    return pts
+
+
+def mixed_prediction(rng, K, R, t):
+    """Points near their patch (valid), far off in the image, and behind the camera."""
+    coords = scene_points(rng, K, R, t, noise_px=6.0)
+    coords[0, 1] = scene_points(rng, K, R, t, noise_px=60.0)[0, 1]  # repro error > clamp
+    coords[1, 2] = R.T @ (np.array([0.1, 0.2, -1.0]) - t)  # behind the camera
+    coords[2, 3] = R.T @ (np.array([0.0, 0.0, 0.05]) - t)  # closer than min_depth
+    return coords
+
+
+def loss_batch(rng):
+    K, R, t, c2w = loss_camera(rng)
+    coords = np.stack([mixed_prediction(rng, K, R, t), scene_points(rng, K, R, t, 3.0)])
+    coords_gt = coords[:, :, :, None, :] + rng.normal(scale=0.1, size=(2, LOSS_H, LOSS_W, 64, 3))
+    valid = rng.random((2, LOSS_H, LOSS_W, 64)) < 0.5
+    conf = rng.random((2, LOSS_H, LOSS_W, 64))
+    batch = {
+        "K": np.stack([K, K]).astype(np.float32),
+        "cam_to_world": np.stack([c2w, c2w]).astype(np.float32),
+        "coords": coords_gt.astype(np.float32),
+        "valid": valid,
+        "has_depth": np.array([False, True]),
+    }
+    return coords, conf, batch, (K, R, t)
+
+
+# ---------------------------------------------------------------- the paper's tables
+
+# The paper's LaTeX source beside the checkout (tests that read it skip where it is absent).
+PAPER_SOURCE = Path(__file__).resolve().parents[2] / "shared" / "seed"
+
+
+def latex_rows(text: str, label: str) -> dict[str, list[tuple[float, float]]]:
+    """The rows of the paper table labelled ``label``: method -> [(cm, deg), ...]."""
+    body = text[text.index(label) :]
+    body = body[: body.index(r"\end{tabular}")]
+    rows = {}
+    for line in body.splitlines():
+        cells = [c.strip() for c in line.strip().rstrip("\\").split("&")]
+        if len(cells) < 3:
+            continue
+        pairs = [re.findall(r"[\d.]+", c) for c in cells[1:]]
+        if all(len(p) == 2 for p in pairs):
+            rows[cells[0]] = [(float(a), float(b)) for a, b in pairs]
+    return rows

@@ -8,17 +8,22 @@ import numpy as np
 import pytest
 
 from sgl_jax import geometry, losses
-from sgl_jax.config import LossConfig
 from sgl_jax.pose import refine_pose
 
-H, W = 3, 4  # patches; the image is 24 x 32 px
-CFG = LossConfig(
-    coord_clamp_m=0.5,
-    repro_clamp_px=20.0,
-    repro_soft_clamp_px=3.0,
-    sigma_px=4.0,
-    coord_target="nearest",  # the NumPy references below are of the nearest-target rule
+from helpers import (
+    LOSS_CFG,
+    LOSS_GRID,
+    loss_batch,
+    loss_camera,
+    mixed_prediction,
+    pixel_centres_np,
+    project_np,
+    random_rotation,
+    scene_points,
 )
+
+H, W = LOSS_GRID
+CFG = LOSS_CFG
 
 # Jitted once per shape (one compile instead of op-by-op dispatch keeps the file fast).
 coordinate_loss = jax.jit(losses.coordinate_loss, static_argnums=3)
@@ -28,52 +33,8 @@ stage1_loss = jax.jit(losses.stage1_loss, static_argnums=2)
 nearest_target_error = jax.jit(losses.nearest_target_error)
 
 
-def _rotation(rng, max_angle):
-    axis = rng.normal(size=3)
-    axis /= np.linalg.norm(axis)
-    angle = rng.uniform(0, max_angle)
-    Kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle) * Kx + (1 - np.cos(angle)) * Kx @ Kx
-
-
-def _camera(rng):
-    K = np.array([[30.0, 0.0, 15.3], [0.0, 33.0, 11.7], [0.0, 0.0, 1.0]])
-    R = _rotation(rng, 0.5)
-    t = rng.normal(size=3)
-    c2w = np.eye(4)
-    c2w[:3, :3] = R.T
-    c2w[:3, 3] = -R.T @ t
-    return K, R, t, c2w
-
-
-def _pixel_centres_np():
-    centres = np.zeros((H, W, 64, 2))
-    for v in range(H):
-        for u in range(W):
-            for k in range(64):
-                centres[v, u, k] = (8 * u + k % 8 + 0.5, 8 * v + k // 8 + 0.5)
-    return centres
-
-
 def _soft_clamp_np(e, c):
     return e if e <= c else np.sqrt(c * e)
-
-
-def _project_np(K, R, t, X):
-    x = R @ X + t
-    return (K @ (x / max(x[2], 1e-6)))[:2], x
-
-
-def _scene_points(rng, K, R, t, noise_px, depth_range=(1.0, 4.0)):
-    """World points that reproject near (noise_px) the centre of their patch."""
-    pts = np.zeros((H, W, 3))
-    for v in range(H):
-        for u in range(W):
-            pix = np.array([8 * u + 4.0, 8 * v + 4.0]) + rng.normal(scale=noise_px, size=2)
-            z = rng.uniform(*depth_range)
-            x_cam = np.linalg.inv(K) @ np.array([pix[0], pix[1], 1.0]) * z
-            pts[v, u] = R.T @ (x_cam - t)
-    return pts
 
 
 def test_coordinate_loss_matches_numpy_and_its_gradient():
@@ -158,11 +119,11 @@ def test_softmin_coordinate_loss_matches_numpy_and_spans_nearest_to_mean():
 
 
 def _numpy_reprojection_and_confidence(coords, conf, K, R, t, cfg):
-    centres = _pixel_centres_np()
+    centres = pixel_centres_np()
     repro, bce, nearest_all, keypoint_all = [], [], np.zeros((H, W)), np.zeros((H, W))
     for v in range(H):
         for u in range(W):
-            p, x = _project_np(K, R, t, coords[v, u])
+            p, x = project_np(K, R, t, coords[v, u])
             r = np.linalg.norm(p[None] - centres[v, u], axis=-1)
             nearest = r.min()
             nearest_all[v, u] = nearest
@@ -176,15 +137,6 @@ def _numpy_reprojection_and_confidence(coords, conf, K, R, t, cfg):
             p_c = np.clip(conf[v, u], cfg.confidence_eps, 1 - cfg.confidence_eps)
             bce.append(np.mean(-(target * np.log(p_c) + (1 - target) * np.log(1 - p_c))))
     return np.mean(repro), np.mean(bce), (nearest_all, keypoint_all)
-
-
-def _mixed_prediction(rng, K, R, t):
-    """Points near their patch (valid), far off in the image, and behind the camera."""
-    coords = _scene_points(rng, K, R, t, noise_px=6.0)
-    coords[0, 1] = _scene_points(rng, K, R, t, noise_px=60.0)[0, 1]  # repro error > clamp
-    coords[1, 2] = R.T @ (np.array([0.1, 0.2, -1.0]) - t)  # behind the camera
-    coords[2, 3] = R.T @ (np.array([0.0, 0.0, 0.05]) - t)  # closer than min_depth
-    return coords
 
 
 def _anchored_target_np(coords_gt, valid, anchor):
@@ -259,7 +211,7 @@ def test_centre_channel_is_the_pixel_next_to_the_patch_centre():
 
 def test_anchored_reprojection_loss_targets_the_anchor_pixel():
     rng = np.random.default_rng(11)
-    K, R, t, c2w = _camera(rng)
+    K, R, t, c2w = loss_camera(rng)
     cfg = dataclasses.replace(CFG, repro_clamp_px=1e4, repro_soft_clamp_px=1e4)
     # Every point reprojects exactly onto the centre of its patch's pixel (row 1, column 6).
     pts = np.zeros((H, W, 3))
@@ -278,8 +230,8 @@ def test_anchored_reprojection_loss_targets_the_anchor_pixel():
 
 def test_reprojection_and_confidence_losses_match_numpy():
     rng = np.random.default_rng(2)
-    K, R, t, c2w = _camera(rng)
-    coords = _mixed_prediction(rng, K, R, t)
+    K, R, t, c2w = loss_camera(rng)
+    coords = mixed_prediction(rng, K, R, t)
     conf = rng.random((H, W, 64))
     conf[0, 0, :5] = 0.0  # exactly at BReLU's floor
     repro_np, bce_np, _ = _numpy_reprojection_and_confidence(coords, conf, K, R, t, CFG)
@@ -298,14 +250,14 @@ def test_reprojection_and_confidence_losses_match_numpy():
 
 def test_reprojection_loss_is_zero_inside_the_patch_and_grows_outside():
     rng = np.random.default_rng(3)
-    K, R, t, c2w = _camera(rng)
+    K, R, t, c2w = loss_camera(rng)
     cfg = dataclasses.replace(CFG, repro_clamp_px=1e4)
-    centred = _scene_points(rng, K, R, t, noise_px=0.0)  # exactly on a pixel-corner point
+    centred = scene_points(rng, K, R, t, noise_px=0.0)  # exactly on a pixel-corner point
     base = float(reprojection_loss(jnp.float32(centred), K, c2w, cfg))
     assert base < 0.75  # within half a pixel diagonal of some pixel centre
     values = []
     for shift in [0.0, 4.0, 8.0, 16.0]:
-        pts = _scene_points(np.random.default_rng(3), K, R, t, noise_px=0.0)
+        pts = scene_points(np.random.default_rng(3), K, R, t, noise_px=0.0)
         cam = (R @ pts.reshape(-1, 3).T).T + t
         cam[:, 0] += shift * cam[:, 2] / K[0, 0]  # moves every projection by `shift` px in x
         moved = (R.T @ (cam - t).T).T.reshape(H, W, 3)
@@ -313,25 +265,9 @@ def test_reprojection_loss_is_zero_inside_the_patch_and_grows_outside():
     assert values[0] < values[1] < values[2] < values[3]
 
 
-def _batch(rng):
-    K, R, t, c2w = _camera(rng)
-    coords = np.stack([_mixed_prediction(rng, K, R, t), _scene_points(rng, K, R, t, 3.0)])
-    coords_gt = coords[:, :, :, None, :] + rng.normal(scale=0.1, size=(2, H, W, 64, 3))
-    valid = rng.random((2, H, W, 64)) < 0.5
-    conf = rng.random((2, H, W, 64))
-    batch = {
-        "K": np.stack([K, K]).astype(np.float32),
-        "cam_to_world": np.stack([c2w, c2w]).astype(np.float32),
-        "coords": coords_gt.astype(np.float32),
-        "valid": valid,
-        "has_depth": np.array([False, True]),
-    }
-    return coords, conf, batch, (K, R, t)
-
-
 def test_stage1_loss_combines_per_image_terms_and_metrics():
     rng = np.random.default_rng(4)
-    coords, conf, batch, (K, R, t) = _batch(rng)
+    coords, conf, batch, (K, R, t) = loss_batch(rng)
     pred = (jnp.float32(coords), jnp.float32(conf))
     loss, metrics = jax.jit(lambda p, b: stage1_loss(p, b, CFG))(pred, batch)
     repro0, bce0, _ = _numpy_reprojection_and_confidence(coords[0], conf[0], K, R, t, CFG)
@@ -382,7 +318,7 @@ def test_stage1_loss_combines_per_image_terms_and_metrics():
 
 def test_stage1_gradient_is_finite_and_batch_helpers_average():
     rng = np.random.default_rng(5)
-    coords, conf, batch, _ = _batch(rng)
+    coords, conf, batch, _ = loss_batch(rng)
     coords = coords.astype(np.float32)
     batch["coords"][batch["valid"] == 0] = np.nan
     grads = jax.jit(jax.grad(lambda c, f: stage1_loss((c, f), batch, CFG)[0], argnums=(0, 1)))(
@@ -441,7 +377,7 @@ def test_geometry_of_patch_errors_follows_channel_convention():
 def test_angle_and_translation_losses_match_numpy_with_finite_gradients():
     rng = np.random.default_rng(8)
     for max_angle in [0.01, 1.0, 3.0]:
-        R_gt, R = _rotation(rng, np.pi), _rotation(rng, max_angle)
+        R_gt, R = random_rotation(rng, np.pi), random_rotation(rng, max_angle)
         R = R @ R_gt
         cos = np.clip((np.trace(R_gt.T @ R) - 1) / 2, -1, 1)
         np.testing.assert_allclose(
@@ -451,7 +387,7 @@ def test_angle_and_translation_losses_match_numpy_with_finite_gradients():
         )
     t_gt, t = rng.normal(size=3), rng.normal(size=3)
     np.testing.assert_allclose(losses.translation_loss(t_gt, t), np.linalg.norm(t_gt - t), 1e-6)
-    R_gt = jnp.float32(_rotation(rng, np.pi))
+    R_gt = jnp.float32(random_rotation(rng, np.pi))
     g_angle = jax.grad(losses.angle_loss, argnums=1)(R_gt, R_gt)
     g_trans = jax.grad(losses.translation_loss, argnums=1)(jnp.float32(t), jnp.float32(t))
     assert np.all(np.isfinite(g_angle)) and np.all(np.isfinite(g_trans))
@@ -461,7 +397,7 @@ def _two_view_bundle():
     """Two cameras over a wall 3 m away; tracks through patch keypoints of image 0 whose exact
     projections fall inside image 1 (one track per patch of image 1)."""
     K = np.array([[30.0, 0.0, 15.3], [0.0, 33.0, 11.7], [0.0, 0.0, 1.0]])
-    R = np.stack([np.eye(3), _rotation(np.random.default_rng(9), 0.05)])
+    R = np.stack([np.eye(3), random_rotation(np.random.default_rng(9), 0.05)])
     t = np.array([[0.0, 0.0, 0.0], [-0.3, 0.1, 0.05]])
     coords = np.full((2, H, W, 3), 5.0)
     tracks, pixels, seen = [], [], set()
@@ -469,7 +405,7 @@ def _two_view_bundle():
         for u in range(W):
             p0 = np.array([8 * u + 2.5, 8 * v + 5.5])
             X = np.linalg.inv(K) @ np.array([*p0, 1.0]) * 3.0  # camera 0 is the world frame
-            p1, _ = _project_np(K, R[1], t[1], X)
+            p1, _ = project_np(K, R[1], t[1], X)
             u1, v1 = int(p1[0] // 8), int(p1[1] // 8)
             if not (0 <= u1 < W and 0 <= v1 < H) or (v1, u1) in seen:
                 continue
@@ -519,7 +455,7 @@ def _numpy_ba(coords, R, t, K, tracks, pixels, mask, posed, cfg):
             if not posed[i]:
                 continue
             for j in obs:
-                p, x = _project_np(K[i], R[i], t[i], ys[j])
+                p, x = project_np(K[i], R[i], t[i], ys[j])
                 if x[2] < cfg.min_depth_m:
                     continue
                 cost = _soft_clamp_np(np.linalg.norm(p - pixels[T, i]), cfg.repro_soft_clamp_px)
@@ -534,8 +470,8 @@ def _numpy_ba(coords, R, t, K, tracks, pixels, mask, posed, cfg):
 def test_bundle_adjustment_loss_matches_a_numpy_loop():
     rng = np.random.default_rng(11)
     n, T = 3, 7
-    K = np.stack([_camera(rng)[0]] * n)
-    R = np.stack([_rotation(rng, 0.2) for _ in range(n)])
+    K = np.stack([loss_camera(rng)[0]] * n)
+    R = np.stack([random_rotation(rng, 0.2) for _ in range(n)])
     t = rng.normal(scale=0.2, size=(n, 3))
     coords = rng.normal(scale=0.5, size=(n, H, W, 3)) + np.array([0.0, 0.0, 3.0])
     coords[1, 0, 0] = [0.0, 0.0, -2.0]  # behind every camera
@@ -564,7 +500,7 @@ def test_bundle_loss_through_the_differentiable_pose_has_finite_nonzero_gradient
     cam_to_world = np.stack([np.asarray(geometry.cam_to_world_matrix(R[i], t[i])) for i in (0, 1)])
     # 2D side of each image's pose problem: where its exact patch points project.
     targets = np.stack(
-        [[_project_np(K[i], R[i], t[i], X)[0] for X in coords[i].reshape(-1, 3)] for i in (0, 1)]
+        [[project_np(K[i], R[i], t[i], X)[0] for X in coords[i].reshape(-1, 3)] for i in (0, 1)]
     )
     noisy = coords + np.random.default_rng(12).normal(scale=0.01, size=coords.shape)
     R, t, K, cam_to_world, targets, pixels = map(
@@ -589,13 +525,13 @@ def test_bundle_loss_through_the_differentiable_pose_has_finite_nonzero_gradient
 
 def _pixel_points_np(points, conf, coords_gt, valid, K, R, t, has_depth, cfg):
     """Per-image stage-1 loss of pixel points [H, W, 64, 3], one pixel at a time."""
-    centres = _pixel_centres_np()
+    centres = pixel_centres_np()
     coord, repro, bce = [], [], []
     for v in range(H):
         for u in range(W):
             r = np.zeros(64)
             for k in range(64):
-                p, x = _project_np(K, R, t, points[v, u, k])
+                p, x = project_np(K, R, t, points[v, u, k])
                 r[k] = np.linalg.norm(p - centres[v, u, k])
                 if valid[v, u, k]:
                     dist = np.linalg.norm(points[v, u, k] - coords_gt[v, u, k])
@@ -614,7 +550,7 @@ def _pixel_points_np(points, conf, coords_gt, valid, K, R, t, has_depth, cfg):
 
 def test_pixel_points_train_every_pixel_for_its_own_pixel_and_report_the_chosen_one():
     rng = np.random.default_rng(7)
-    coords, conf, batch, (K, R, t) = _batch(rng)
+    coords, conf, batch, (K, R, t) = loss_batch(rng)
     # Pixel points: each patch's point plus a per-pixel jitter, so the 64 points differ.
     points = coords[:, :, :, None, :] + rng.normal(scale=0.05, size=(2, H, W, 64, 3))
     pred = (jnp.float32(points), jnp.float32(conf))

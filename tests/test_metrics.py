@@ -1,8 +1,6 @@
 """Metrics and the accuracy table against hand-computed values and the paper's own tables."""
 
 import math
-import re
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -10,7 +8,7 @@ import pytest
 
 from sgl_jax import metrics
 
-PAPER_SOURCE = Path(__file__).resolve().parents[2] / "shared" / "seed"
+from helpers import PAPER_SOURCE, latex_rows
 
 
 def _pose(rvec, centre):
@@ -102,27 +100,13 @@ def test_table_rows_and_reference_column():
     assert table[3].startswith("| room | 0.80 | - | - | 0.0 | 0.0 | 0.0 | 1 | 1 |")
 
 
-def _latex_rows(text: str, label: str) -> dict[str, list[tuple[float, float]]]:
-    body = text[text.index(label) :]
-    body = body[: body.index(r"\end{tabular}")]
-    rows = {}
-    for line in body.splitlines():
-        cells = [c.strip() for c in line.strip().rstrip("\\").split("&")]
-        if len(cells) < 3:
-            continue
-        pairs = [re.findall(r"[\d.]+", c) for c in cells[1:]]
-        if all(len(p) == 2 for p in pairs):
-            rows[cells[0]] = [(float(a), float(b)) for a, b in pairs]
-    return rows
-
-
 def test_paper_numbers_match_the_paper_source():
     files = sorted(PAPER_SOURCE.glob("*.txt")) if PAPER_SOURCE.is_dir() else []
     if not files:
         pytest.skip(f"paper source not found at {PAPER_SOURCE}")
     text = files[0].read_text()
-    sota = _latex_rows(text, r"\label{sota}")  # Table 1: SGL is the last column
-    ablation = _latex_rows(text, r"\label{table:ablation}")  # SGL (S.=4) is the first column
+    sota = latex_rows(text, r"\label{sota}")  # Table 1: SGL is the last column
+    ablation = latex_rows(text, r"\label{table:ablation}")  # SGL (S.=4) is the first column
     names = {v: k for k, v in metrics.PAPER_NAMES.items()}
     for display, key in names.items():
         expected = sota[display][-1] if display in sota else ablation[display][0]

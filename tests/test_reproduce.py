@@ -5,10 +5,11 @@ import json
 from pathlib import Path
 
 import pytest
-from test_metrics import PAPER_SOURCE, _latex_rows
 
 from sgl_jax import metrics, reproduce, train
 from sgl_jax.cli import reproduce as reproduce_cli
+
+from helpers import PAPER_SOURCE, latex_rows
 
 # The tiny config (conftest's tiny_config) as --set flags (the cells' own settings come after).
 TINY_KEYS = (
@@ -28,7 +29,7 @@ def test_ablation_numbers_match_the_paper_source():
     files = sorted(PAPER_SOURCE.glob("*.txt")) if PAPER_SOURCE.is_dir() else []
     if not files:
         pytest.skip(f"paper source not found at {PAPER_SOURCE}")
-    rows = _latex_rows(files[0].read_text(), r"\label{table:ablation}")
+    rows = latex_rows(files[0].read_text(), r"\label{table:ablation}")
     names = {v: k for k, v in metrics.PAPER_NAMES.items()}
     assert {names[display] for display in rows} == set(reproduce.PAPER_ABLATION)
     for display, numbers in rows.items():

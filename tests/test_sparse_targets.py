@@ -9,16 +9,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_losses import (
-    CFG,
-    H,
-    W,
-    _batch,
-    _camera,
-    _mixed_prediction,
-    _pixel_centres_np,
-    _project_np,
-)
 
 from sgl_jax import losses, train
 from sgl_jax.cli import train as train_cli
@@ -26,7 +16,19 @@ from sgl_jax.config import DataConfig, load_preset, override
 from sgl_jax.data import augment, open_scene, pipeline
 from sgl_jax.data.records import Frame
 
-from helpers import write_cambridge
+from helpers import (
+    LOSS_CFG,
+    LOSS_GRID,
+    loss_batch,
+    loss_camera,
+    mixed_prediction,
+    pixel_centres_np,
+    project_np,
+    write_cambridge,
+)
+
+H, W = LOSS_GRID
+CFG = LOSS_CFG
 
 SPARSE = dataclasses.replace(CFG, sparse_targets=True, sparse_weight=7.0)
 
@@ -37,8 +39,8 @@ def _soft_clamp(e, c):
 
 def _numpy_repro_patch(point, v, u, K, R, t, cfg):
     """The DSAC*-style reprojection cost (px, or the fallback's L1 metres) of one patch."""
-    p, x = _project_np(K, R, t, point)
-    nearest = np.linalg.norm(p[None] - _pixel_centres_np()[v, u], axis=-1).min()
+    p, x = project_np(K, R, t, point)
+    nearest = np.linalg.norm(p[None] - pixel_centres_np()[v, u], axis=-1).min()
     if cfg.min_depth_m <= x[2] <= cfg.max_depth_m and nearest < cfg.repro_clamp_px:
         return _soft_clamp(nearest, cfg.repro_soft_clamp_px)
     ray = np.linalg.inv(K) @ np.array([8 * u + 4.0, 8 * v + 4.0, 1.0])
@@ -79,8 +81,8 @@ def _sparse_targets(rng, coords):
 
 def _sparse_image(rng):
     """A prediction (near, far off and behind the camera), its SfM points, the camera."""
-    K, R, t, c2w = _camera(rng)
-    coords = _mixed_prediction(rng, K, R, t)
+    K, R, t, c2w = loss_camera(rng)
+    coords = mixed_prediction(rng, K, R, t)
     return (coords, *_sparse_targets(rng, coords), (K, R, t, c2w))
 
 
@@ -136,7 +138,7 @@ def test_sparse_loss_gradient_pulls_each_patch_towards_its_point():
 
 def test_stage1_loss_uses_sparse_targets_only_without_depth_and_vmaps():
     rng = np.random.default_rng(13)
-    coords, conf, batch, (K, R, t) = _batch(rng)  # image 0 without depth, image 1 with
+    coords, conf, batch, (K, R, t) = loss_batch(rng)  # image 0 without depth, image 1 with
     c2w = batch["cam_to_world"][0].astype(np.float64)
     targets = [_sparse_targets(rng, coords[i]) for i in range(2)]
     coords_gt = np.stack([g for g, _ in targets])
