@@ -47,9 +47,10 @@ class LoopTimers:
     """Seconds spent in the functions the training loop calls, per stage, while active.
 
     ``patch()`` is a context manager that replaces the module attributes the loop looks up
-    (``sgl_jax.train``'s step functions, ``_finite_or_raise`` and ``save_checkpoint``, the
-    sharding module's ``shard_batch``, the pipeline's ``BatchIterator.__next__`` and
-    ``make_batch``, ``BundleBatches.__call__``) with timed wrappers and restores them on exit.
+    (``sgl_jax.train``'s step functions and ``_finite_or_raise``, ``sgl_jax.checkpoint``'s
+    ``save_checkpoint``, the sharding module's ``shard_batch``, the pipeline's
+    ``BatchIterator.__next__`` and ``make_batch``, ``BundleBatches.__call__``) with timed
+    wrappers and restores them on exit.
     """
 
     def __init__(self) -> None:
@@ -91,7 +92,7 @@ class LoopTimers:
 
     @contextlib.contextmanager
     def patch(self):
-        from sgl_jax import sharding
+        from sgl_jax import checkpoint, sharding
         from sgl_jax import train as train_lib
         from sgl_jax.data import pipeline
 
@@ -105,7 +106,7 @@ class LoopTimers:
                     "metrics_fetch", train_lib._finite_or_raise, first="first_metrics_fetch"
                 ),
             ),
-            (train_lib, "save_checkpoint", self.timed("checkpoint", train_lib.save_checkpoint)),
+            (checkpoint, "save_checkpoint", self.timed("checkpoint", checkpoint.save_checkpoint)),
             (train_lib, "step_key", self.timed("step_key", train_lib.step_key)),
             (sharding, "shard_batch", self.timed("shard_batch", sharding.shard_batch)),
             (

@@ -8,9 +8,12 @@ Owns the on-disk layout of params and how :func:`sgl_jax.load` finds them.
                                 {"variables": flax variables, "scene_center": [3] float32}
     <dir>/model_config.json     the ModelConfig (architecture), written after orbax finished
 
-**Training workdir** (written by the trainer's orbax CheckpointManager)::
+**Training workdir** (written by :func:`save_checkpoint` through the orbax CheckpointManager of
+:func:`checkpoint_manager`)::
 
     <workdir>/checkpoints/<step>/params/    the same orbax tree as above (item "params")
+    <workdir>/checkpoints/<step>/train_state/  {"step": [] int32, "opt_state": optax state}
+                                            (item "train_state", what a resumed run restores)
     <workdir>/checkpoints/<step>/config/    the full Config as JSON (orbax JsonSave, item
                                             "config"); its "model" section is the architecture
                                             (:func:`saved_run_config` reads it)
@@ -25,24 +28,30 @@ interrupted save never looks complete.
 from __future__ import annotations
 
 import json
+import logging
 import os
 from pathlib import Path
+from typing import Any
 
 import jax
 import orbax.checkpoint as ocp
 
-from sgl_jax.config import ModelConfig, from_dict, to_dict
+from sgl_jax.config import Config, ModelConfig, TrainConfig, from_dict, to_dict
 from sgl_jax.model import SGLParams, init_params
+
+LOG = logging.getLogger("sgl_jax.checkpoint")
 
 MODEL_CONFIG_FILE = "model_config.json"
 RUN_CONFIG_FILE = "config.json"  # the run's Config at the top of a training workdir
 ORBAX_METADATA_FILE = "_METADATA"
 CHECKPOINTS_DIR = "checkpoints"
 PARAMS_ITEM = "params"
+TRAIN_STATE_ITEM = "train_state"  # step and optimiser state, beside the params item
 CONFIG_ITEM = "config"
 
 
 def _tree(params: SGLParams) -> dict:
+    """The orbax tree of a params directory and of a checkpoint's params item."""
     return {"variables": params.variables, "scene_center": params.scene_center}
 
 
@@ -142,3 +151,81 @@ def find_params_dir(path: str | os.PathLike) -> Path:
         f"no complete params under {path}: expected a params directory ({MODEL_CONFIG_FILE} + "
         f"orbax tree) or <workdir>/{CHECKPOINTS_DIR}/<step>/{PARAMS_ITEM}; steps seen: {steps}"
     )
+
+
+# ----------------------------------------------------------------------------- training workdirs
+
+
+def checkpoint_manager(workdir: str | os.PathLike, config: TrainConfig) -> ocp.CheckpointManager:
+    """orbax manager of ``<workdir>/checkpoints/<step>/{params, train_state, config}``,
+    keeping the newest ``keep_checkpoints`` steps."""
+    options = ocp.CheckpointManagerOptions(
+        max_to_keep=config.keep_checkpoints, create=True, enable_async_checkpointing=False
+    )
+    return ocp.CheckpointManager(
+        Path(workdir).absolute() / CHECKPOINTS_DIR,
+        options=options,
+        item_names=(PARAMS_ITEM, TRAIN_STATE_ITEM, CONFIG_ITEM),
+    )
+
+
+def save_checkpoint(manager: ocp.CheckpointManager, state: Any, config: Config) -> int:
+    """Writes a train state (anything with ``step``, ``params`` and ``opt_state``, e.g.
+    :class:`sgl_jax.train.TrainState`) at its step, synchronously and finalised atomically;
+    returns the step."""
+    step = int(state.step)
+    manager.save(
+        step,
+        args=ocp.args.Composite(
+            params=ocp.args.StandardSave(_tree(state.params)),
+            train_state=ocp.args.StandardSave({"step": state.step, "opt_state": state.opt_state}),
+            config=ocp.args.JsonSave(to_dict(config)),
+        ),
+    )
+    manager.wait_until_finished()
+    return step
+
+
+def restore_checkpoint(manager: ocp.CheckpointManager, target: Any) -> tuple[Any, int] | None:
+    """The newest checkpoint that restores into ``target``'s structure, as ``target`` with its
+    ``step``, params and ``opt_state`` replaced, and its step (``None`` if none).
+
+    A step whose files fail to restore (cut short, corrupted) is reported and skipped in
+    favour of the next older one.
+    """
+    abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, target)
+    for step in sorted(manager.all_steps(), reverse=True):
+        try:
+            restored = manager.restore(
+                step,
+                args=ocp.args.Composite(
+                    params=ocp.args.StandardRestore(_tree(abstract.params)),
+                    train_state=ocp.args.StandardRestore(
+                        {"step": abstract.step, "opt_state": abstract.opt_state}
+                    ),
+                ),
+            )
+        except Exception as error:  # noqa: BLE001 - orbax raises many types for a bad step
+            LOG.warning(
+                "checkpoint %d in %s is unusable (%s); trying older", step, manager.directory, error
+            )
+            continue
+        params = target.params.replace(**restored[PARAMS_ITEM])
+        train_state = restored[TRAIN_STATE_ITEM]
+        state = target.replace(
+            step=train_state["step"], params=params, opt_state=train_state["opt_state"]
+        )
+        return state, step
+    return None
+
+
+def checkpoint_train_config(manager: ocp.CheckpointManager, step: int) -> TrainConfig | None:
+    """The ``train`` section of the config saved with checkpoint ``step`` (``None``: none)."""
+    try:
+        saved = manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))[
+            CONFIG_ITEM
+        ]
+    except Exception as error:  # noqa: BLE001 - orbax raises many types for a missing item
+        LOG.warning("checkpoint %d has no readable config (%s)", step, error)
+        return None
+    return from_dict(TrainConfig, saved.get("train", {}))

@@ -25,7 +25,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-import orbax.checkpoint as ocp
 from jax.experimental import multihost_utils
 
 from sgl_jax import bundles, checkpoint, data, keypoints, losses, model, pnp, pose, track_filter
@@ -33,7 +32,6 @@ from sgl_jax import config as config_lib
 from sgl_jax import sharding as sharding_lib
 from sgl_jax.config import Config, TrainConfig
 from sgl_jax.data import augment, pipeline, targets
-from sgl_jax.data.records import LOG
 from sgl_jax.progress import progress_bar
 
 STAGES = (1, 2)
@@ -373,99 +371,7 @@ class BundleBatches:
         return out
 
 
-# ----------------------------------------------------------------------------- checkpoints
-
-
-# The layout sgl_jax.checkpoint documents and sgl_jax.load reads.
-CHECKPOINT_DIR = checkpoint.CHECKPOINTS_DIR
-CONFIG_FILE = checkpoint.RUN_CONFIG_FILE  # the run's Config beside the checkpoints
-METRICS_FILE = "metrics.jsonl"
-TRAIN_STATE_ITEM = "train_state"  # step and optimiser state, beside the params item
-
-
-def checkpoint_manager(workdir: str | Path, config: TrainConfig) -> ocp.CheckpointManager:
-    """orbax manager of ``<workdir>/checkpoints/<step>/{params, train_state, config}``,
-    keeping the newest ``keep_checkpoints`` steps."""
-    options = ocp.CheckpointManagerOptions(
-        max_to_keep=config.keep_checkpoints, create=True, enable_async_checkpointing=False
-    )
-    return ocp.CheckpointManager(
-        Path(workdir).absolute() / CHECKPOINT_DIR,
-        options=options,
-        item_names=(checkpoint.PARAMS_ITEM, TRAIN_STATE_ITEM, checkpoint.CONFIG_ITEM),
-    )
-
-
-def save_checkpoint(manager: ocp.CheckpointManager, state: TrainState, config: Config) -> int:
-    """Writes ``state`` at its step (synchronously, finalised atomically); returns the step."""
-    step = int(state.step)
-    manager.save(
-        step,
-        args=ocp.args.Composite(
-            params=ocp.args.StandardSave(
-                {"variables": state.params.variables, "scene_center": state.params.scene_center}
-            ),
-            train_state=ocp.args.StandardSave({"step": state.step, "opt_state": state.opt_state}),
-            config=ocp.args.JsonSave(config_lib.to_dict(config)),
-        ),
-    )
-    manager.wait_until_finished()
-    return step
-
-
-def restore_checkpoint(
-    manager: ocp.CheckpointManager, target: TrainState
-) -> tuple[TrainState, int] | None:
-    """The newest checkpoint that restores into ``target``'s structure (``None`` if none).
-
-    A step whose files fail to restore (cut short, corrupted) is reported and skipped in
-    favour of the next older one.
-    """
-    abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, target)
-    for step in sorted(manager.all_steps(), reverse=True):
-        try:
-            restored = manager.restore(
-                step,
-                args=ocp.args.Composite(
-                    params=ocp.args.StandardRestore(
-                        {
-                            "variables": abstract.params.variables,
-                            "scene_center": abstract.params.scene_center,
-                        }
-                    ),
-                    train_state=ocp.args.StandardRestore(
-                        {"step": abstract.step, "opt_state": abstract.opt_state}
-                    ),
-                ),
-            )
-        except Exception as error:  # noqa: BLE001 - orbax raises many types for a bad step
-            LOG.warning(
-                "checkpoint %d in %s is unusable (%s); trying older", step, manager.directory, error
-            )
-            continue
-        params = target.params.replace(
-            variables=restored["params"]["variables"],
-            scene_center=restored["params"]["scene_center"],
-        )
-        state = TrainState(
-            step=restored["train_state"]["step"],
-            params=params,
-            opt_state=restored["train_state"]["opt_state"],
-        )
-        return state, step
-    return None
-
-
-def checkpoint_train_config(manager: ocp.CheckpointManager, step: int) -> TrainConfig | None:
-    """The ``train`` section of the config saved with checkpoint ``step`` (``None``: none)."""
-    try:
-        saved = manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))[
-            "config"
-        ]
-    except Exception as error:  # noqa: BLE001 - orbax raises many types for a missing item
-        LOG.warning("checkpoint %d has no readable config (%s)", step, error)
-        return None
-    return config_lib.from_dict(TrainConfig, saved.get("train", {}))
+METRICS_FILE = "metrics.jsonl"  # one JSON row per log step and test evaluation
 
 
 def resume_stages(done: TrainConfig, requested: TrainConfig, step: int) -> tuple[TrainConfig, str]:
@@ -618,22 +524,22 @@ def train(
     center = targets.mean_scene_coordinate(frames)
     params = model.init_params(jax.random.PRNGKey(config.train.seed), config.model, center)
     state = create_train_state(params, config.train)
-    manager = checkpoint_manager(workdir, config.train)
+    manager = checkpoint.checkpoint_manager(workdir, config.train)
     resumed_from = None
     if resume:
-        restored = restore_checkpoint(manager, state)
+        restored = checkpoint.restore_checkpoint(manager, state)
         if restored is None:
             print(f"no usable checkpoint in {manager.directory}; starting at step 0")
         else:
             state, resumed_from = restored
-            done = checkpoint_train_config(manager, resumed_from) or config.train
+            done = checkpoint.checkpoint_train_config(manager, resumed_from) or config.train
             stages, note = resume_stages(done, config.train, resumed_from)
             config = dataclasses.replace(config, train=stages)
             print(note, flush=True)
     tcfg = config.train
     total = tcfg.stage1_steps + tcfg.stage2_steps
     if jax.process_index() == 0:
-        config_lib.save_json(config, workdir / CONFIG_FILE)
+        config_lib.save_json(config, workdir / checkpoint.RUN_CONFIG_FILE)
     state = sharding_lib.replicate(state, mesh)
     log = MetricsLog(workdir / METRICS_FILE)
     start = int(state.step)
@@ -703,7 +609,7 @@ def train(
                     )
                 )
             if save:
-                last_checkpoint = save_checkpoint(manager, state, config)
+                last_checkpoint = checkpoint.save_checkpoint(manager, state, config)
             if probe is not None and (step % tcfg.eval_every == 0 or step == total):
                 evaluated = time.perf_counter()
                 row = probe.evaluate(state.params)

@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import shutil
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -94,3 +95,52 @@ def test_missing_paths(tmp_path):
         find_params_dir(tmp_path)
     with pytest.raises(FileNotFoundError, match="not an orbax params directory"):
         load_params(tmp_path)
+
+
+# Written by the trainer of commit 68ce1b8 (before issue 13 moved the orbax code into
+# sgl_jax.checkpoint): a toy state (variables {"params": {"w": [3], "b": [1]}}, Adam) after two
+# updates, saved at step 2 with `train.checkpoint_manager` / `train.save_checkpoint`.
+OLD_WORKDIR = Path(__file__).resolve().parent / "fixtures" / "train_checkpoint_68ce1b8"
+
+
+def _toy_state(train_config):
+    from sgl_jax import model, train
+
+    params = model.SGLParams(
+        variables={"params": {"w": jnp.zeros(3), "b": jnp.zeros(1)}},
+        scene_center=jnp.zeros(3),
+        config=CONFIG,
+    )
+    return train.create_train_state(params, train_config)
+
+
+def test_a_checkpoint_written_before_issue_13_restores_and_trains_on(tmp_path):
+    """Step, params, scene centre, optimiser state and config of the old layout restore, and
+    the next update equals the old code's third update (values printed by the old code)."""
+    from sgl_jax import checkpoint, train
+    from sgl_jax.config import TrainConfig
+
+    workdir = shutil.copytree(OLD_WORKDIR, tmp_path / "run")
+    train_config = TrainConfig(
+        learning_rate=1e-2, warmup_steps=0, stage1_steps=3, stage2_steps=2, keep_checkpoints=1
+    )
+    manager = checkpoint.checkpoint_manager(workdir, train_config)
+    try:
+        state, step = checkpoint.restore_checkpoint(manager, _toy_state(train_config))
+        assert checkpoint.checkpoint_train_config(manager, step) == train_config
+    finally:
+        manager.close()
+    assert step == 2 and int(state.step) == 2
+    variables = state.params.variables["params"]
+    np.testing.assert_allclose(variables["w"], [0.98264062, -1.98642039, 2.99566913], rtol=1e-7)
+    np.testing.assert_allclose(variables["b"], [0.48237515], rtol=1e-7)
+    np.testing.assert_allclose(state.params.scene_center, [0.1, 0.2, 0.3], rtol=1e-7)
+    grads = {"params": {"w": jnp.array([-1.0, 2.0, 0.5]), "b": jnp.array([-0.5])}}
+    state, metrics = train._apply_gradients(state, grads, train_config, stage=1)
+    np.testing.assert_allclose(
+        state.params.variables["params"]["w"], [0.98226708, -1.98628402, 2.99632502], rtol=1e-6
+    )
+    np.testing.assert_allclose(state.params.variables["params"]["b"], [0.48259264], rtol=1e-6)
+    np.testing.assert_allclose(float(metrics["learning_rate"]), 0.0028749995, rtol=1e-6)
+    # The params item is the layout load_params reads (architecture from the config item).
+    assert find_params_dir(workdir) == workdir / "checkpoints" / "2" / "params"

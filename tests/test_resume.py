@@ -9,8 +9,8 @@ import jax
 import numpy as np
 import pytest
 
+from sgl_jax import checkpoint, train
 from sgl_jax import config as config_lib
-from sgl_jax import train
 from sgl_jax.config import Config, TrainConfig
 from sgl_jax.data import open_scene
 
@@ -70,7 +70,7 @@ def test_stopped_and_resumed_run_equals_unbroken_run(scene, tmp_path):
     steps = sorted(int(p.name) for p in (tmp_path / "broken" / "checkpoints").iterdir())
     assert steps == [3, 5]
     assert (tmp_path / "broken" / "checkpoints" / "5" / "config").is_dir()
-    assert (tmp_path / "broken" / train.CONFIG_FILE).exists()
+    assert (tmp_path / "broken" / checkpoint.RUN_CONFIG_FILE).exists()
     lines = (tmp_path / "broken" / train.METRICS_FILE).read_text().splitlines()
     assert len(lines) == 4 + 2  # steps 1-4, then 4-5 again after the resume
 
@@ -80,14 +80,14 @@ def test_nan_stops_with_step_and_stage_and_keeps_last_good_checkpoint(scene, tmp
     config = _config(learning_rate=1e30, checkpoint_every=1, stage1_steps=4, stage2_steps=0)
     with pytest.raises(train.TrainingDiverged, match=r"step 1 \(stage 1\).*checkpoint 1"):
         train.train(config, scene, tmp_path, progress=False)
-    manager = train.checkpoint_manager(tmp_path, config.train)
+    manager = checkpoint.checkpoint_manager(tmp_path, config.train)
     assert manager.latest_step() == 1
     from sgl_jax import model
 
     target = train.create_train_state(
         model.init_params(jax.random.PRNGKey(0), config.model), config.train
     )
-    state, step = train.restore_checkpoint(manager, target)
+    state, step = checkpoint.restore_checkpoint(manager, target)
     assert step == 1 and int(state.step) == 1
     assert all(np.all(np.isfinite(x)) for x in _leaves(state))
 
@@ -140,7 +140,7 @@ def test_resumed_run_with_more_steps_extends_stage_2(scene, tmp_path, capsys):
     assert "resuming at step 5 after stage 1 (finished at step 3, kept)" in out
     assert resumed.resumed_from == 5 and int(resumed.state.step) == 9
     assert (resumed.config.train.stage1_steps, resumed.config.train.stage2_steps) == (3, 6)
-    saved = config_lib.load_json(Config, tmp_path / train.CONFIG_FILE)
+    saved = config_lib.load_json(Config, tmp_path / checkpoint.RUN_CONFIG_FILE)
     assert (saved.train.stage1_steps, saved.train.stage2_steps) == (3, 6)
     rows = [json.loads(line) for line in (tmp_path / train.METRICS_FILE).open()]
     assert [(r["step"], r["stage"]) for r in rows][5:] == [(6, 2), (7, 2), (8, 2), (9, 2)]

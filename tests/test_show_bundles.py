@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import sgl_jax
-from sgl_jax import bundles, model, show_bundles, train
+from sgl_jax import bundles, checkpoint, model, show_bundles, train
 from sgl_jax.cli import show_bundles as show_bundles_cli
 from sgl_jax.config import SelectionConfig
 from sgl_jax.data import open_scene, synthetic
@@ -50,14 +50,14 @@ def workdir(covisible, tmp_path_factory):
     its bundle table, and the training frame with the most retrieved neighbours."""
     scene, config, _ = covisible
     run = tmp_path_factory.mktemp("runs") / "tiny"
-    manager = train.checkpoint_manager(run, config.train)
+    manager = checkpoint.checkpoint_manager(run, config.train)
     centre = np.mean(scene.split("train").cam_to_world[:, :3, 3], axis=0)
     for step, seed in ((2, 1), (4, 2)):
         params = _unsaturated(model.init_params(jax.random.PRNGKey(seed), config.model, centre))
         state = train.create_train_state(params, config.train).replace(
             step=jnp.asarray(step, jnp.int32)
         )
-        train.save_checkpoint(manager, state, config)
+        checkpoint.save_checkpoint(manager, state, config)
     manager.close()
     table = bundles.build_bundle_table(
         scene.split("train"), run / "bundles", config.bundle, config.train.bundle_size

@@ -129,7 +129,7 @@ def test_scale_steps_keeps_the_preset_ratio_and_run_config_reads_saved_config(tm
     from sgl_jax import config as config_lib
 
     saved = config_lib.override(fresh, ["train.batch_size=6"])
-    config_lib.save_json(saved, tmp_path / train.CONFIG_FILE)
+    config_lib.save_json(saved, tmp_path / checkpoint.RUN_CONFIG_FILE)
     resumed = train_cli.run_config(
         "synthetic", tmp_path, preset="cpu", steps=None, resume=True, overrides=("train.seed=3",)
     )

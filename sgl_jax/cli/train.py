@@ -15,8 +15,8 @@ from typing import Any
 
 import jax
 
+from sgl_jax import checkpoint, data, model, train
 from sgl_jax import config as config_lib
-from sgl_jax import data, model, train
 from sgl_jax import sharding as sharding_lib
 from sgl_jax.cli import common
 from sgl_jax.config import Config
@@ -89,7 +89,7 @@ def run_config(
     """The run's Config: the saved one when resuming a workdir that has it, else the preset;
     then ``overrides`` (``key=value``) and ``steps``. A resumed run's stage lengths are then
     settled by :func:`sgl_jax.train.resume_stages` against its checkpoint."""
-    saved = workdir / train.CONFIG_FILE
+    saved = workdir / checkpoint.RUN_CONFIG_FILE
     if resume and saved.exists():
         config = config_lib.load_json(Config, saved)
     else:
@@ -230,7 +230,7 @@ def _train(args: argparse.Namespace) -> int:
     )
     print(
         f"trained in {time.perf_counter() - started:.0f} s ({rates}); "
-        f"checkpoint {result.last_checkpoint} in {workdir / train.CHECKPOINT_DIR}"
+        f"checkpoint {result.last_checkpoint} in {workdir / checkpoint.CHECKPOINTS_DIR}"
     )
     if args.no_eval:
         return common.EXIT_OK
