@@ -454,7 +454,7 @@ def run_train_stage2(ctx: Context, shape: Shape) -> list[dict]:
     import tempfile
 
     from sgl_jax import bundles, train
-    from sgl_jax.data import open_scene, pipeline, synthetic, targets
+    from sgl_jax.data import bundle_batches, open_scene, pipeline, synthetic, targets
 
     config = stage2_config(shape, ctx.smoke)
     scene_config = synthetic.SyntheticSceneConfig(
@@ -471,7 +471,7 @@ def run_train_stage2(ctx: Context, shape: Shape) -> list[dict]:
         table = bundles.build_bundle_table(
             frames, f"{root}/cache", config.bundle, config.train.bundle_size
         )
-        batch_np = train.BundleBatches(frames, table, config)(0)
+        batch_np = bundle_batches.BundleBatches(frames, table, config)(0)
         stage1_batch = pipeline.make_batch(frames, config.data, shape.batch, seed=0, step=0)
         center = targets.mean_scene_coordinate(frames)
     params = random_params(config.model).replace(scene_center=jnp.asarray(center, jnp.float32))

@@ -94,7 +94,7 @@ class LoopTimers:
     def patch(self):
         from sgl_jax import checkpoint, sharding
         from sgl_jax import train as train_lib
-        from sgl_jax.data import pipeline
+        from sgl_jax.data import bundle_batches, pipeline
 
         replaced = [
             (train_lib, "train_step_stage1", self.staged_step(1, train_lib.train_step_stage1)),
@@ -116,9 +116,9 @@ class LoopTimers:
             ),
             (pipeline, "make_batch", self.timed("producer_make_batch", pipeline.make_batch, 1)),
             (
-                train_lib.BundleBatches,
+                bundle_batches.BundleBatches,
                 "__call__",
-                self.timed("producer_bundle_batch", train_lib.BundleBatches.__call__, 2),
+                self.timed("producer_bundle_batch", bundle_batches.BundleBatches.__call__, 2),
             ),
         ]
         saved = [(owner, name, getattr(owner, name)) for owner, name, _ in replaced]
@@ -205,7 +205,7 @@ def run_loop(
 ) -> list[dict]:
     """One loop run and the isolated steps after it: a row per stage (see the module doc)."""
     from sgl_jax import train as train_lib
-    from sgl_jax.data import open_scene, pipeline, synthetic
+    from sgl_jax.data import bundle_batches, open_scene, pipeline, synthetic
 
     isolated_steps = isolated_steps or ISOLATED_STEPS
     config = loop_config(smoke, stage1_steps, stage2_steps)
@@ -236,7 +236,7 @@ def run_loop(
             1: pipeline.make_batch(
                 frames, config.data, config.train.batch_size, config.train.seed, stage1_steps
             ),
-            2: train_lib.BundleBatches(frames, table, config)(stage1_steps),
+            2: bundle_batches.BundleBatches(frames, table, config)(stage1_steps),
         }
         state = result.state
         isolated = {}

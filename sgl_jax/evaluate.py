@@ -49,9 +49,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import queue
 import sys
-import threading
 import time
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -66,6 +64,7 @@ import numpy as np
 from sgl_jax import api, checkpoint, keypoints, metrics, model, pnp
 from sgl_jax import config as config_lib
 from sgl_jax.config import Config
+from sgl_jax.data import pipeline
 from sgl_jax.model import SGLParams
 from sgl_jax.progress import progress_bar
 
@@ -171,47 +170,6 @@ def _batches(
         yield pack(pending)
 
 
-_DONE = object()
-
-
-def _prefetch(iterator: Iterator, depth: int) -> Iterator:
-    """Runs ``iterator`` in a background thread, ``depth`` items ahead; re-raises its errors."""
-    items: queue.Queue = queue.Queue(maxsize=max(1, depth))
-    stop = threading.Event()
-
-    def put(item: Any) -> None:
-        while not stop.is_set():
-            try:
-                items.put(item, timeout=0.1)
-                return
-            except queue.Full:
-                continue
-
-    def work() -> None:
-        try:
-            for item in iterator:
-                put(item)
-                if stop.is_set():
-                    return
-            put(_DONE)
-        except BaseException as error:  # noqa: BLE001 - handed to the consumer thread
-            put(error)
-
-    thread = threading.Thread(target=work, name="sgl-eval-prefetch", daemon=True)
-    thread.start()
-    try:
-        while True:
-            item = items.get()
-            if item is _DONE:
-                return
-            if isinstance(item, BaseException):
-                raise item
-            yield item
-    finally:
-        stop.set()
-        thread.join(timeout=5.0)
-
-
 def _batch_size(batch_size: int | None, config: Config) -> int:
     batch_size = int(batch_size or config.eval.batch_size)
     if batch_size < 1:
@@ -234,7 +192,7 @@ def _run(
     chex.assert_rank(alpha_array, 1)
     records: list[list[dict]] = [[] for _ in alphas]
     unusable: list[dict] = []
-    batches = _prefetch(
+    batches = pipeline.prefetch(
         _batches(frames, batch_size, params.config.patch_size, unusable), config.eval.prefetch
     )
     bar = progress_bar(total=len(frames), desc="evaluate", unit="frame", disable=not progress)
@@ -280,6 +238,7 @@ def _run(
                 )
             bar.update(batch.count)
     finally:
+        batches.close()
         bar.close()
         pool.shutdown(wait=True, cancel_futures=True)
     if start is None:

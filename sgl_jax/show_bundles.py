@@ -19,7 +19,7 @@ from tqdm.auto import tqdm
 
 from sgl_jax import bundles, checkpoint, evaluate, keypoints, model, runs, track_filter
 from sgl_jax.config import Config
-from sgl_jax.data import pipeline
+from sgl_jax.data import bundle_batches, pipeline  # BundleBatches: cached to network pixels
 
 
 class BundleView(NamedTuple):
@@ -51,11 +51,9 @@ def bundle_view(
     params: model.SGLParams, config: Config, frames: Any, table: bundles.BundleTable, index: int
 ) -> BundleView:
     """The bundle of training frame ``index`` under ``params`` (see :class:`BundleView`)."""
-    from sgl_jax import train  # BundleBatches holds the cached-pixel to network-pixel mapping
-
     if not 0 <= index < len(frames):
         raise ValueError(f"--frame {index}: the training split has frames 0..{len(frames) - 1}")
-    mapping = train.BundleBatches(frames, table, config, cache_size=1)
+    mapping = bundle_batches.BundleBatches(frames, table, config, cache_size=1)
     bundle = bundles.bundle_tracks(
         table, index, mapping.image_hw, config.bundle, mapping.pixel_scale, mapping.pixel_offset
     )

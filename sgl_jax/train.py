@@ -16,7 +16,6 @@ import functools
 import json
 import math
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -31,7 +30,8 @@ from sgl_jax import bundles, checkpoint, data, keypoints, losses, model, pnp, po
 from sgl_jax import config as config_lib
 from sgl_jax import sharding as sharding_lib
 from sgl_jax.config import Config, TrainConfig
-from sgl_jax.data import augment, pipeline, targets
+from sgl_jax.data import pipeline, targets
+from sgl_jax.data.bundle_batches import BundleBatches
 from sgl_jax.progress import progress_bar
 
 STAGES = (1, 2)
@@ -317,60 +317,6 @@ def _to_host(x: jax.Array | np.ndarray) -> np.ndarray:
     return np.asarray(x)
 
 
-class BundleBatches:
-    """Stage-2 batches, a pure function of (seed, step): ``B`` anchor frames drawn like the
-    stage-1 order (``pipeline.batch_indices``), each with its bundle (``bundles.bundle_batch``),
-    and the un-augmented examples of every bundle image (the cached SIFT matches live in the
-    unwarped images). Arrays are ``[B, n, ...]`` plus the match tables ``[B, T, n, ...]``.
-    ``pixel_scale`` and ``pixel_offset`` map a cached match pixel p to ``p * scale - offset``
-    in the example (:func:`bundles.downsample_to_patches`).
-    """
-
-    def __init__(
-        self, frames: Any, table: bundles.BundleTable, config: Config, cache_size: int = 512
-    ) -> None:
-        self.frames, self.table, self.config = frames, table, config
-        width, height = augment.output_size(config.data, config.model.patch_size)
-        self.image_hw = (height, width)
-        source_hw = np.unique(np.asarray(table.image_hw), axis=0)
-        if len(source_hw) != 1:
-            raise ValueError(
-                f"bundle table has images of several sizes {source_hw.tolist()}; the stage-2 "
-                "batch maps match pixels with one scale"
-            )
-        # Matches move like the un-augmented example's pixels: its resize (aspect kept) and
-        # centre crop, i.e. the affine of ``augment.sample_warp`` without rng. That affine
-        # depends on the two sizes only (not on K or the pose), so any camera gives it.
-        source_wh = (int(source_hw[0][1]), int(source_hw[0][0]))
-        affine = augment.sample_warp(
-            None, np.eye(3), np.eye(4), source_wh, (width, height), config.data
-        ).affine
-        self.pixel_scale = (float(affine[0, 0]), float(affine[1, 1]))
-        self.pixel_offset = (float(-affine[0, 2]), float(-affine[1, 2]))
-        self._example = functools.lru_cache(maxsize=cache_size)(self._load_example)
-
-    def _load_example(self, index: int) -> dict[str, np.ndarray]:
-        return pipeline.frame_example(self.frames[index], self.config.data, None)
-
-    def __call__(self, step: int) -> dict[str, np.ndarray]:
-        train = self.config.train
-        anchors = pipeline.batch_indices(len(self.frames), train.batch_size, train.seed, step)
-        out = bundles.bundle_batch(
-            anchors,
-            self.table,
-            self.image_hw,
-            self.config.bundle,
-            self.pixel_scale,
-            self.pixel_offset,
-        )
-        B, n = out["bundle_index"].shape
-        examples = [self._example(int(i)) for i in out["bundle_index"].reshape(-1)]
-        for key in examples[0]:
-            stacked = np.stack([e[key] for e in examples])
-            out[key] = stacked.reshape(B, n, *stacked.shape[1:])
-        return out
-
-
 METRICS_FILE = "metrics.jsonl"  # one JSON row per log step and test evaluation
 
 
@@ -552,10 +498,8 @@ def train(
     )
     stage1_batches = None
     stage2_batches = None
-    prefetch = ThreadPoolExecutor(max_workers=1)
     try:
         step = start
-        pending = None
         stage_start, stage_clock = start, (start, time.perf_counter())
         while step < total and (stop_at is None or step < stop_at):
             stage = 1 if step < tcfg.stage1_steps else 2
@@ -573,15 +517,15 @@ def train(
                     table = bundles.build_bundle_table(
                         frames, workdir / "bundles", config.bundle, tcfg.bundle_size
                     )
-                    stage2_batches = BundleBatches(frames, table, config)
+                    make = BundleBatches(frames, table, config)
+                    stage2_batches = pipeline.prefetch(map(make, range(step, total)), depth=1)
                     if step > stage_start:
                         rates[1] = _rate(stage_clock, step)
                     stage_start, stage_clock = step, (step, time.perf_counter())
                 if step == tcfg.stage1_steps:
                     # Placed like the step's outputs, or the second stage-2 step recompiles.
                     state = sharding_lib.replicate(start_stage(state, tcfg, 2), mesh)
-                host_batch = (pending or prefetch.submit(stage2_batches, step)).result()
-                pending = prefetch.submit(stage2_batches, step + 1) if step + 1 < total else None
+                host_batch = next(stage2_batches)
                 step_fn = train_step_stage2
             bar.set_description(f"stage {stage}")
             batch = sharding_lib.shard_batch(host_batch, mesh)
@@ -625,9 +569,10 @@ def train(
             rates[1 if step <= tcfg.stage1_steps else 2] = _rate(stage_clock, step)
     finally:
         bar.close()
-        prefetch.shutdown(wait=False, cancel_futures=True)
         if stage1_batches is not None:
             stage1_batches.close()
+        if stage2_batches is not None:
+            stage2_batches.close()
         manager.close()
     return TrainResult(state, workdir, last_checkpoint, rates, resumed_from, config)
 

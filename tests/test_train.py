@@ -12,7 +12,7 @@ import pytest
 from sgl_jax import bundles, checkpoint, losses, model, train
 from sgl_jax.cli import train as train_cli
 from sgl_jax.config import Config, ModelConfig, TrainConfig
-from sgl_jax.data import open_scene, pipeline
+from sgl_jax.data import bundle_batches, open_scene, pipeline
 
 from helpers import TINY_SETS
 
@@ -88,7 +88,7 @@ def test_stage2_batches_and_steps_lower_the_loss(tiny, tmp_path):
     scene, config, _ = tiny
     frames = scene.split("train")
     table = bundles.build_bundle_table(frames, tmp_path, config.bundle, config.train.bundle_size)
-    make = train.BundleBatches(frames, table, config)
+    make = bundle_batches.BundleBatches(frames, table, config)
     batch = make(3)
     n = config.train.bundle_size + 1
     assert batch["image"].shape == (2, n, 48, 64, 3)
@@ -182,7 +182,7 @@ def test_bundle_batches_map_match_pixels_onto_the_cropped_example(tiny):
     config = dataclasses.replace(
         config, data=dataclasses.replace(config.data, image_height=24, image_width=40)
     )
-    make = train.BundleBatches(frames, _matchless_table(frames), config)
+    make = bundle_batches.BundleBatches(frames, _matchless_table(frames), config)
     np.testing.assert_allclose(make.pixel_scale, (0.625, 0.625))
     np.testing.assert_allclose(make.pixel_offset, (0.0, 3.0))
 

@@ -4,7 +4,8 @@
 epoch-wise permutation drawn from (seed, epoch) and each slot's augmentation from
 (seed, step, slot), so a run resumed at step s sees exactly what an unbroken run sees.
 ``BatchIterator`` runs ``make_batch`` for consecutive steps in a background thread (frames of
-a batch are decoded by ``config.loader_threads`` threads; OpenCV and NumPy release the GIL).
+a batch are decoded by ``config.loader_threads`` threads; OpenCV and NumPy release the GIL);
+that thread is :func:`prefetch`, the package's one prefetcher.
 
 Batch keys: image [B, H, W, 3] uint8, K [B, 3, 3] float32, cam_to_world [B, 4, 4] float32,
 coords [B, h, w, 64, 3] float32, valid [B, h, w, 64] bool, has_depth [B] bool, index [B]
@@ -14,10 +15,12 @@ int32. Frames without dense depth (Cambridge) get their SfM points as sparse tar
 
 from __future__ import annotations
 
+import itertools
 import queue
 import threading
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -27,6 +30,7 @@ from sgl_jax.data.records import LOG, DataError, Frame, FrameList
 from sgl_jax.data.targets import patch_targets, sparse_depth
 
 _ORDER_STREAM, _AUGMENT_STREAM = 0, 1  # independent RNG streams per seed
+T = TypeVar("T")
 
 
 def batch_indices(
@@ -158,10 +162,61 @@ def make_batch(
     return {key: np.stack([e[key] for e in examples]) for key in examples[0]}
 
 
+_DONE = object()
+
+
+def prefetch(iterator: Iterable[T], depth: int) -> Iterator[T]:
+    """``iterator``'s items, produced by a background thread up to ``depth`` items ahead.
+
+    The one prefetcher of the package: stage-1 batches (:class:`BatchIterator`), stage-2
+    bundle batches (:mod:`sgl_jax.train`) and test batches (:mod:`sgl_jax.evaluate`). An
+    error raised while producing an item is re-raised by the ``next`` that would have returned
+    it; closing the generator (``close()``, or leaving a ``for`` loop over it) stops the
+    thread after the item it is producing.
+    """
+    items: queue.Queue = queue.Queue(maxsize=max(1, depth))
+    stop = threading.Event()
+
+    def put(item: Any) -> None:
+        while not stop.is_set():
+            try:
+                items.put(item, timeout=0.1)
+                return
+            except queue.Full:
+                continue
+
+    def work() -> None:
+        try:
+            for item in iterator:
+                put(item)
+                if stop.is_set():
+                    return
+            put(_DONE)
+        except BaseException as error:  # noqa: BLE001 - handed to the consumer thread
+            put(error)
+
+    def consume() -> Iterator[T]:
+        try:
+            while True:
+                item = items.get()
+                if item is _DONE:
+                    return
+                if isinstance(item, BaseException):
+                    raise item
+                yield item
+        finally:
+            stop.set()
+            thread.join(timeout=10)
+
+    thread = threading.Thread(target=work, name="sgl-prefetch", daemon=True)
+    thread.start()  # now, not at the first ``next``: the first item is made meanwhile
+    return consume()
+
+
 class BatchIterator(Iterator[dict[str, np.ndarray]]):
     """Yields ``make_batch(..., step)`` for step = start_step, start_step + 1, ... forever.
 
-    A background thread keeps up to ``config.prefetch`` batches ready; errors raised while
+    :func:`prefetch` keeps up to ``config.prefetch`` batches ready; errors raised while
     building a batch are re-raised by ``next``. ``step`` is the step of the next batch.
     Use as a context manager or call ``close()``.
     """
@@ -178,43 +233,22 @@ class BatchIterator(Iterator[dict[str, np.ndarray]]):
         shuffle: bool = True,
     ) -> None:
         self.step = start_step
-        self._queue: queue.Queue = queue.Queue(maxsize=max(1, config.prefetch))
-        self._stop = threading.Event()
         self._pool = ThreadPoolExecutor(max_workers=max(1, config.loader_threads))
-        self._args = (frames, config, batch_size, seed)
-        self._options = dict(augment=augment, shuffle=shuffle, pool=self._pool)
-        self._thread = threading.Thread(target=self._produce, args=(start_step,), daemon=True)
-        self._thread.start()
-
-    def _produce(self, step: int) -> None:
-        while not self._stop.is_set():
-            try:
-                item = (make_batch(*self._args, step, **self._options), None)
-            except Exception as error:  # handed to the consumer, which re-raises it
-                item = (None, error)
-            while not self._stop.is_set():
-                try:
-                    self._queue.put(item, timeout=0.1)
-                    break
-                except queue.Full:
-                    continue
-            if item[1] is not None:
-                return
-            step += 1
+        options = dict(augment=augment, shuffle=shuffle, pool=self._pool)
+        # make_batch is looked up per batch (benchmarks.loop times it by replacing it).
+        batches = (
+            make_batch(frames, config, batch_size, seed, step, **options)
+            for step in itertools.count(start_step)
+        )
+        self._batches = prefetch(batches, config.prefetch)
 
     def __next__(self) -> dict[str, np.ndarray]:
-        if self._stop.is_set():
-            raise StopIteration
-        batch, error = self._queue.get()
-        if error is not None:
-            self.close()
-            raise error
+        batch = next(self._batches)
         self.step += 1
         return batch
 
     def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=10)
+        self._batches.close()
         self._pool.shutdown(wait=False, cancel_futures=True)
 
     def __enter__(self) -> BatchIterator:
