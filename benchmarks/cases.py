@@ -280,9 +280,8 @@ def stage1_step(train, params: model.SGLParams, batch_np: dict):
     own = jax.tree.map(jnp.copy, params)
     state = train.create_train_state(own, config.train, stage=1)
     batch = {k: jnp.asarray(v) for k, v in batch_np.items()}
-    key = jax.random.key(0)
-    compiled = train.train_step_stage1.lower(state, batch, key, config).compile()
-    return compiled, Carry(compiled, (state,), batch, key)
+    compiled = train.train_step_stage1.lower(state, batch, config).compile()
+    return compiled, Carry(compiled, (state,), batch)
 
 
 def default_train_step(params: model.SGLParams, shape: Shape):
@@ -476,12 +475,11 @@ def run_train_stage2(ctx: Context, shape: Shape) -> list[dict]:
         center = targets.mean_scene_coordinate(frames)
     params = random_params(config.model).replace(scene_center=jnp.asarray(center, jnp.float32))
     state = train.create_train_state(params, config.train, stage=1)
-    for step in range(STAGE2_WARM_STEPS):
-        key = train.step_key(config.train.seed, step)
-        state, _ = train.train_step_stage1(state, stage1_batch, key, config)
+    for _step in range(STAGE2_WARM_STEPS):
+        state, _ = train.train_step_stage1(state, stage1_batch, config)
     state = train.start_stage(state, config.train, 2)
     batch = {k: jnp.asarray(v) for k, v in batch_np.items()}
-    step = Carry(train.train_step_stage2, (state,), batch, jax.random.key(0), config)
+    step = Carry(train.train_step_stage2, (state,), batch, config)
     last = {}
 
     def run():

@@ -14,8 +14,7 @@ Where the loop's time goes: :class:`LoopTimers` wraps, for the duration of the r
 functions the loop calls (nothing in ``sgl_jax`` changes): ``next()`` of the stage-1 batch
 iterator (waiting for the prefetch thread), ``shard_batch`` (host -> device copy), the step
 call (dispatch; it returns before the step ends where XLA runs asynchronously), the metrics
-fetch at log steps (waits for the step), checkpoint saves, the step's PRNG key (``step_key``,
-a small JAX computation per step), and, in the producer threads,
+fetch at log steps (waits for the step), checkpoint saves, and, in the producer threads,
 ``make_batch`` / ``BundleBatches`` (the batch assembly and augmentation that shares the cores
 with the step). The process CPU time over the loop says how many cores the run kept busy.
 """
@@ -107,7 +106,6 @@ class LoopTimers:
                 ),
             ),
             (checkpoint, "save_checkpoint", self.timed("checkpoint", checkpoint.save_checkpoint)),
-            (train_lib, "step_key", self.timed("step_key", train_lib.step_key)),
             (sharding, "shard_batch", self.timed("shard_batch", sharding.shard_batch)),
             (
                 pipeline.BatchIterator,
@@ -168,19 +166,17 @@ def _isolated(step_fn, state, batch_np: dict, config, steps: int) -> tuple[list[
     """Wall ms of ``steps`` back-to-back calls of ``step_fn`` (each waited for) on one batch,
     after one untimed (compiling) call; returns the times and the last state."""
     from sgl_jax import sharding
-    from sgl_jax import train as train_lib
 
     # Placed as the loop places them, so that the loop's compiled step is reused.
     mesh = sharding.make_mesh()
     batch = sharding.shard_batch(batch_np, mesh)
     state = sharding.replicate(state, mesh)
-    key = train_lib.step_key(config.train.seed, 0)
-    state, metrics = step_fn(state, batch, key, config)
+    state, metrics = step_fn(state, batch, config)
     jax.block_until_ready((state, metrics))
     times = []
     for _ in range(steps):
         start = time.perf_counter()
-        state, metrics = step_fn(state, batch, key, config)
+        state, metrics = step_fn(state, batch, config)
         jax.block_until_ready((state, metrics))
         times.append((time.perf_counter() - start) * 1e3)
     return times, state

@@ -1,21 +1,30 @@
-"""Training: the train state, the optimiser, one jit-compiled step per stage and the loop that
-drives them (data parallel, checkpointed, resumable, NaN-guarded).
+"""Training: the train state (params, optimiser and its state), one jit-compiled step per
+stage, and :func:`run_stage`, the loop that :func:`train` runs once per stage (data parallel,
+checkpointed, resumable, NaN-guarded).
 
 Stage 1 trains scene coordinates and confidences (``losses.stage1_loss``). Stage 2 is the
 paper's BA trainer: a jitted forward and keypoint selection, OpenCV PnP+RANSAC on the host for
 the initial poses and inliers, then a jitted loss/grad step with the differentiable pose
 (``pose.py``), L_angle + beta L_trans + gamma L_BA over bundles (``bundles.py``) and the stage-1
-loss kept as a regulariser. Keys are ``fold_in(PRNGKey(seed), step)`` and the data order is a
-pure function of (seed, step), so a resumed run reproduces an unbroken one.
+loss kept as a regulariser.
+
+Randomness: the steps draw no random numbers (they take no PRNG key). Everything random in a
+run is NumPy's, seeded by (seed, step): the data order and the augmentation
+(:mod:`sgl_jax.data.pipeline`) and the stage-2 anchors
+(:class:`~sgl_jax.data.bundle_batches.BundleBatches`); the initial weights come from
+``PRNGKey(seed)``. So a resumed run reproduces an unbroken one. Checkpoints (orbax) are
+written and read by :mod:`sgl_jax.checkpoint`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
 import math
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -35,6 +44,7 @@ from sgl_jax.data.bundle_batches import BundleBatches
 from sgl_jax.progress import progress_bar
 
 STAGES = (1, 2)
+METRICS_FILE = "metrics.jsonl"  # one JSON row per log step and test evaluation
 
 
 class TrainingDiverged(RuntimeError):
@@ -43,11 +53,28 @@ class TrainingDiverged(RuntimeError):
 
 @flax.struct.dataclass
 class TrainState:
-    """``step`` [] int32 (global step over both stages), the params and the optimiser state."""
+    """``step`` [] int32 (global step over both stages), the params, the optimiser state, and
+    (static, not saved) the stage's optimiser ``tx`` and ``schedule``, its learning rate as a
+    function of the global step."""
 
     step: jax.Array
     params: model.SGLParams
     opt_state: optax.OptState
+    tx: optax.GradientTransformation = flax.struct.field(pytree_node=False)
+    schedule: optax.Schedule = flax.struct.field(pytree_node=False)
+
+    def apply_gradients(self, grads: dict) -> tuple[TrainState, dict[str, jax.Array]]:
+        """One optimiser update of ``params.variables``; also returns the gradients' global
+        norm and the learning rate of this step."""
+        updates, opt_state = self.tx.update(grads, self.opt_state, self.params.variables)
+        variables = optax.apply_updates(self.params.variables, updates)
+        new_state = self.replace(
+            step=self.step + 1, params=self.params.replace(variables=variables), opt_state=opt_state
+        )
+        return new_state, {
+            "grad_norm": optax.tree.norm(grads),
+            "learning_rate": self.schedule(self.step),
+        }
 
 
 def stage_steps(config: TrainConfig, stage: int) -> int:
@@ -58,7 +85,8 @@ def stage_steps(config: TrainConfig, stage: int) -> int:
 
 
 def learning_rate_schedule(config: TrainConfig, stage: int) -> optax.Schedule:
-    """Linear warmup then cosine decay to ``final_lr_fraction`` of the peak, over the stage.
+    """Linear warmup then cosine decay to ``final_lr_fraction`` of the peak, over the stage
+    (a function of the step within the stage).
 
     Warmup is capped at a quarter of the stage so tiny runs still decay; it starts at
     ``peak / warmup`` rather than 0 so that no step is wasted at a zero rate.
@@ -76,13 +104,16 @@ def learning_rate_schedule(config: TrainConfig, stage: int) -> optax.Schedule:
     )
 
 
+@functools.cache
 def make_optimizer(config: TrainConfig, stage: int) -> optax.GradientTransformation:
     """Global-norm clipping then AdamW on ``learning_rate_schedule(config, stage)``.
 
     Both stages use the same chain, so their optimiser states have one tree structure and a
     checkpoint of either stage restores into the same target. The chain runs on the params
     flattened into one vector (``optax.flatten``): one fused update instead of one per leaf,
-    which measured 35% less XLA compile time of the whole stage-1 step on CPU.
+    which measured 35% less XLA compile time of the whole stage-1 step on CPU. Cached: a train
+    state holds its optimiser as static data, and one object per (config, stage) lets every
+    state of that stage reuse the compiled steps.
     """
     chain = optax.chain(
         optax.clip_by_global_norm(config.grad_clip_norm),
@@ -91,37 +122,34 @@ def make_optimizer(config: TrainConfig, stage: int) -> optax.GradientTransformat
     return optax.flatten(chain)
 
 
+@functools.cache
+def _global_schedule(config: TrainConfig, stage: int) -> optax.Schedule:
+    """The learning rate of ``stage`` as a function of the global step (cached as above)."""
+    schedule = learning_rate_schedule(config, stage)
+    first = 0 if stage == 1 else config.stage1_steps
+    return lambda step: schedule(step - first)
+
+
 def create_train_state(params: model.SGLParams, config: TrainConfig, stage: int = 1) -> TrainState:
     """A fresh state at the start of ``stage``; the optimiser sees only ``params.variables``."""
-    step = 0 if stage == 1 else config.stage1_steps
-    opt_state = make_optimizer(config, stage).init(params.variables)
-    return TrainState(step=jnp.asarray(step, jnp.int32), params=params, opt_state=opt_state)
-
-
-def start_stage(state: TrainState, config: TrainConfig, stage: int) -> TrainState:
-    """``state`` with a fresh optimiser for ``stage`` (its own rate and warmup), params kept."""
-    return state.replace(opt_state=make_optimizer(config, stage).init(state.params.variables))
-
-
-def step_key(seed: int, step: int | jax.Array) -> jax.Array:
-    """The PRNG key of global ``step``: ``fold_in(PRNGKey(seed), step)``."""
-    return jax.random.fold_in(jax.random.PRNGKey(seed), step)
-
-
-def _apply_gradients(
-    state: TrainState, grads: dict, config: TrainConfig, stage: int
-) -> tuple[TrainState, jax.Array]:
     tx = make_optimizer(config, stage)
-    updates, opt_state = tx.update(grads, state.opt_state, state.params.variables)
-    variables = optax.apply_updates(state.params.variables, updates)
-    new_state = state.replace(
-        step=state.step + 1, params=state.params.replace(variables=variables), opt_state=opt_state
+    return TrainState(
+        step=jnp.asarray(0 if stage == 1 else config.stage1_steps, jnp.int32),
+        params=params,
+        opt_state=tx.init(params.variables),
+        tx=tx,
+        schedule=_global_schedule(config, stage),
     )
-    stage_step = state.step - (0 if stage == 1 else config.stage1_steps)
-    return new_state, {
-        "grad_norm": optax.tree.norm(grads),
-        "learning_rate": learning_rate_schedule(config, stage)(stage_step),
-    }
+
+
+def start_stage(
+    state: TrainState, config: TrainConfig, stage: int, *, fresh: bool = True
+) -> TrainState:
+    """``state`` with the optimiser of ``stage`` (its own rate and warmup), params kept; its
+    optimiser state new (``fresh``: the stage starts) or kept (a run resumed inside it)."""
+    tx = make_optimizer(config, stage)
+    opt_state = tx.init(state.params.variables) if fresh else state.opt_state
+    return state.replace(opt_state=opt_state, tx=tx, schedule=_global_schedule(config, stage))
 
 
 def _stage1_loss(variables: dict, params: model.SGLParams, batch: dict, config: Config):
@@ -131,19 +159,18 @@ def _stage1_loss(variables: dict, params: model.SGLParams, batch: dict, config: 
 
 @functools.partial(jax.jit, static_argnames=("config",), donate_argnames=("state",))
 def train_step_stage1(
-    state: TrainState, batch: dict, key: jax.Array, config: Config
+    state: TrainState, batch: dict, config: Config
 ) -> tuple[TrainState, dict[str, jax.Array]]:
-    """One stage-1 step (scene coordinates + confidence); returns the new state and metrics.
+    """One stage-1 step (scene coordinates + confidence); returns the new state and metrics
+    (the loss terms, ``grad_norm`` and the step's ``learning_rate``), on the device.
 
     ``batch``: the pipeline's dict (image [B, H, W, 3] uint8, K [B, 3, 3], cam_to_world
     [B, 4, 4], coords [B, h, w, 64, 3], valid [B, h, w, 64], has_depth [B]); sharded along B
-    it runs data parallel. ``key`` is unused by the deterministic stage-1 loss and kept so both
-    stages share one signature. ``state`` is donated.
+    it runs data parallel. ``state`` is donated.
     """
-    del key
     grad_fn = jax.value_and_grad(_stage1_loss, has_aux=True)
     (loss, metrics), grads = grad_fn(state.params.variables, state.params, batch, config)
-    state, update_metrics = _apply_gradients(state, grads, config.train, stage=1)
+    state, update_metrics = state.apply_gradients(grads)
     return state, {**metrics, "loss": loss, **update_metrics}
 
 
@@ -273,21 +300,21 @@ _STAGE1_KEYS = ("K", "cam_to_world", "coords", "valid", "has_depth")
 
 @functools.partial(jax.jit, static_argnames=("config",), donate_argnames=("state",))
 def stage2_update(
-    state: TrainState, batch: dict, init: InitialPoses | None, key: jax.Array, config: Config
+    state: TrainState, batch: dict, init: InitialPoses | None, config: Config
 ) -> tuple[TrainState, dict[str, jax.Array]]:
     """Part (c): loss, gradients and update of one stage-2 step; ``init`` from the host RANSAC
     (``None``: RANSAC runs inside through ``jax.pure_callback``). ``state`` is donated."""
-    del key
     grad_fn = jax.value_and_grad(_stage2_loss, has_aux=True)
     (loss, metrics), grads = grad_fn(state.params.variables, state.params, batch, init, config)
-    state, update_metrics = _apply_gradients(state, grads, config.train, stage=2)
+    state, update_metrics = state.apply_gradients(grads)
     return state, {**metrics, "loss": loss, **update_metrics}
 
 
 def train_step_stage2(
-    state: TrainState, batch: dict, key: jax.Array, config: Config
+    state: TrainState, batch: dict, config: Config
 ) -> tuple[TrainState, dict[str, jax.Array]]:
-    """One BA-trainer step on a bundle batch (:func:`make_bundle_batch`; arrays ``[B, n, ...]``).
+    """One BA-trainer step on a bundle batch (:class:`~sgl_jax.data.bundle_batches.BundleBatches`;
+    arrays ``[B, n, ...]``); returns the new state and metrics, on the device.
 
     ``config.train.stage2_pnp == "host"``: (a) :func:`stage2_forward`, (b) OpenCV RANSAC on
     the host, (c) :func:`stage2_update`; ``"callback"``: (c) alone with RANSAC inside it
@@ -296,7 +323,7 @@ def train_step_stage2(
     """
     mode = config.train.stage2_pnp
     if mode == "callback":
-        return stage2_update(state, batch, None, key, config)
+        return stage2_update(state, batch, None, config)
     if mode != "host":
         raise ValueError(f"train.stage2_pnp must be 'host' or 'callback', got {mode!r}")
     points, kps = stage2_forward(state.params, batch, config)
@@ -307,7 +334,7 @@ def train_step_stage2(
     image_sharding = getattr(batch["image"], "sharding", None)
     if isinstance(image_sharding, jax.sharding.NamedSharding):
         init = sharding_lib.shard_batch(init, image_sharding.mesh)
-    return stage2_update(state, batch, InitialPoses(**init), key, config)
+    return stage2_update(state, batch, InitialPoses(**init), config)
 
 
 def _to_host(x: jax.Array | np.ndarray) -> np.ndarray:
@@ -317,7 +344,7 @@ def _to_host(x: jax.Array | np.ndarray) -> np.ndarray:
     return np.asarray(x)
 
 
-METRICS_FILE = "metrics.jsonl"  # one JSON row per log step and test evaluation
+# ----------------------------------------------------------------------------- resuming
 
 
 def resume_stages(done: TrainConfig, requested: TrainConfig, step: int) -> tuple[TrainConfig, str]:
@@ -429,6 +456,7 @@ class TrainResult:
 
 
 def _finite_or_raise(metrics: dict, step: int, stage: int, manager) -> dict[str, float]:
+    """``metrics`` fetched to the host (waits for the step) and checked for NaN/Inf."""
     values = {k: float(v) for k, v in metrics.items()}
     if not (math.isfinite(values["loss"]) and math.isfinite(values["grad_norm"])):
         good = manager.latest_step()
@@ -440,6 +468,77 @@ def _finite_or_raise(metrics: dict, step: int, stage: int, manager) -> dict[str,
             "lower learning rate via --set) and run with --resume."
         )
     return values
+
+
+@dataclasses.dataclass
+class RunLoop:
+    """What the stages of one :func:`train` call share: the config, the mesh, the checkpoint
+    manager, the metrics log, the test probe, the progress bar and the run's clock.
+
+    ``first_step`` is the global step this process started at (its first step is always
+    logged); ``last_checkpoint`` the newest saved step.
+    """
+
+    config: Config
+    mesh: jax.sharding.Mesh
+    manager: Any  # orbax CheckpointManager (sgl_jax.checkpoint.checkpoint_manager)
+    log: MetricsLog
+    probe: TestProbe | None
+    bar: Any
+    clock: RunClock
+    first_step: int
+    last_checkpoint: int | None = None
+
+
+def run_stage(
+    step_fn: Callable,
+    batches: Iterator[dict[str, np.ndarray]],
+    state: TrainState,
+    num_steps: int,
+    stage: int,
+    run: RunLoop,
+) -> tuple[TrainState, float]:
+    """Runs ``num_steps`` steps of ``stage`` from ``state`` (global step ``state.step``) on
+    host batches from ``batches``; returns the state and the stage's steps/s.
+
+    Per step: the host batch placed on the mesh, ``step_fn(state, batch, config)``. The
+    metrics stay on the device except at log steps (every ``log_every``, the run's first step,
+    the stage's last step and every checkpoint step): there they are fetched, checked for
+    NaN/Inf (:class:`TrainingDiverged`) and written to ``metrics.jsonl``, so every checkpoint
+    is finite. Checkpoints every ``checkpoint_every`` steps and at the stage's end; test
+    evaluations every ``eval_every`` steps and at the run's last step. The rate counts from the
+    end of the stage's first (compiling) step and leaves out the test evaluations.
+    """
+    tcfg = run.config.train
+    total = tcfg.stage1_steps + tcfg.stage2_steps
+    stage_end = tcfg.stage1_steps if stage == 1 else total
+    first = int(state.step)
+    clock = (first, time.perf_counter())
+    run.bar.set_description(f"stage {stage}")
+    for step in range(first + 1, first + num_steps + 1):  # the global step after this one
+        batch = sharding_lib.shard_batch(next(batches), run.mesh)
+        state, metrics = step_fn(state, batch, run.config)
+        if step == first + 1:
+            clock = (step, time.perf_counter())
+        run.bar.update(1)
+        save = step % tcfg.checkpoint_every == 0 or step == stage_end
+        if step % tcfg.log_every == 0 or step == run.first_step + 1 or save:
+            values = _finite_or_raise(metrics, step - 1, stage, run.manager)
+            run.bar.set_postfix(loss=f"{values['loss']:.4g}", refresh=False)
+            head = dict(event="train", step=step, stage=stage, time=time.time())
+            rate = {"steps_per_second": _rate(clock, step)}
+            run.log.write(head | run.clock.elapsed() | values | rate)
+        if save:
+            run.last_checkpoint = checkpoint.save_checkpoint(run.manager, state, run.config)
+        if run.probe is not None and (step % tcfg.eval_every == 0 or step == total):
+            evaluated = time.perf_counter()
+            row = run.probe.evaluate(state.params)
+            spent = time.perf_counter() - evaluated
+            run.clock.excluded_s += spent  # time-to-accuracy counts training only
+            clock = (clock[0], clock[1] + spent)
+            head = dict(event="eval", step=step, stage=stage, time=time.time())
+            run.log.write(head | run.clock.elapsed() | row)
+    return state, _rate(clock, first + num_steps)
 
 
 def train(
@@ -486,95 +585,48 @@ def train(
     total = tcfg.stage1_steps + tcfg.stage2_steps
     if jax.process_index() == 0:
         config_lib.save_json(config, workdir / checkpoint.RUN_CONFIG_FILE)
-    state = sharding_lib.replicate(state, mesh)
-    log = MetricsLog(workdir / METRICS_FILE)
     start = int(state.step)
-    last_checkpoint = manager.latest_step()
-    rates: dict[int, float] = {}
-    probe = TestProbe(scene, config) if tcfg.eval_every > 0 else None
-    run_clock = RunClock()
+    stop = total if stop_at is None else max(start, min(total, stop_at))
     bar = progress_bar(
         total=total, initial=start, disable=not progress, unit="step", dynamic_ncols=True
     )
-    stage1_batches = None
-    stage2_batches = None
+    run = RunLoop(
+        config=config,
+        mesh=mesh,
+        manager=manager,
+        log=MetricsLog(workdir / METRICS_FILE),
+        probe=TestProbe(scene, config) if tcfg.eval_every > 0 else None,
+        bar=bar,
+        clock=RunClock(),
+        first_step=start,
+        last_checkpoint=manager.latest_step(),
+    )
+    rates: dict[int, float] = {}
+    step = start
+    state = sharding_lib.replicate(state, mesh)
     try:
-        step = start
-        stage_start, stage_clock = start, (start, time.perf_counter())
-        while step < total and (stop_at is None or step < stop_at):
-            stage = 1 if step < tcfg.stage1_steps else 2
-            if stage == 1:
-                if stage1_batches is None:
-                    stage1_batches = pipeline.BatchIterator(
-                        frames, config.data, tcfg.batch_size, tcfg.seed, start_step=step
-                    )
-                host_batch = next(stage1_batches)
-                step_fn = train_step_stage1
-            else:
-                if stage2_batches is None:
-                    if stage1_batches is not None:
-                        stage1_batches.close()
-                    table = bundles.build_bundle_table(
-                        frames, workdir / "bundles", config.bundle, tcfg.bundle_size
-                    )
-                    make = BundleBatches(frames, table, config)
-                    stage2_batches = pipeline.prefetch(map(make, range(step, total)), depth=1)
-                    if step > stage_start:
-                        rates[1] = _rate(stage_clock, step)
-                    stage_start, stage_clock = step, (step, time.perf_counter())
-                if step == tcfg.stage1_steps:
-                    # Placed like the step's outputs, or the second stage-2 step recompiles.
-                    state = sharding_lib.replicate(start_stage(state, tcfg, 2), mesh)
-                host_batch = next(stage2_batches)
-                step_fn = train_step_stage2
-            bar.set_description(f"stage {stage}")
-            batch = sharding_lib.shard_batch(host_batch, mesh)
-            state, metrics = step_fn(state, batch, step_key(tcfg.seed, step), config)
-            step += 1
-            if step == stage_start + 1:  # rates exclude the stage's first (compiling) step
-                stage_clock = (step, time.perf_counter())
-            bar.update(1)
-            stage_end = step in (tcfg.stage1_steps, total)
-            save = step % tcfg.checkpoint_every == 0 or stage_end
-            # Metrics stay on the device between log steps (fetching them waits for the step);
-            # checking them before every save keeps every checkpoint finite.
-            if step % tcfg.log_every == 0 or step == start + 1 or stage_end or save:
-                values = _finite_or_raise(metrics, step - 1, stage, manager)
-                bar.set_postfix(loss=f"{values['loss']:.4g}", refresh=False)
-                log.write(
-                    dict(
-                        event="train",
-                        step=step,
-                        stage=stage,
-                        time=time.time(),
-                        **run_clock.elapsed(),
-                        **values,
-                        steps_per_second=_rate(stage_clock, step),
-                    )
-                )
-            if save:
-                last_checkpoint = checkpoint.save_checkpoint(manager, state, config)
-            if probe is not None and (step % tcfg.eval_every == 0 or step == total):
-                evaluated = time.perf_counter()
-                row = probe.evaluate(state.params)
-                spent = time.perf_counter() - evaluated
-                run_clock.excluded_s += spent  # time-to-accuracy counts training only
-                stage_clock = (stage_clock[0], stage_clock[1] + spent)
-                log.write(
-                    dict(event="eval", step=step, stage=stage, time=time.time())
-                    | run_clock.elapsed()
-                    | row
-                )
-        if step > stage_start:
-            rates[1 if step <= tcfg.stage1_steps else 2] = _rate(stage_clock, step)
+        if step < min(tcfg.stage1_steps, stop):
+            num_steps = min(tcfg.stage1_steps, stop) - step
+            with pipeline.BatchIterator(
+                frames, config.data, tcfg.batch_size, tcfg.seed, start_step=step
+            ) as batches:
+                state, rates[1] = run_stage(train_step_stage1, batches, state, num_steps, 1, run)
+            step += num_steps
+        if step < stop:
+            table = bundles.build_bundle_table(
+                frames, workdir / "bundles", config.bundle, tcfg.bundle_size
+            )
+            # Placed like the step's outputs, or the second stage-2 step recompiles.
+            fresh = step == tcfg.stage1_steps
+            state = sharding_lib.replicate(start_stage(state, tcfg, 2, fresh=fresh), mesh)
+            make = BundleBatches(frames, table, config)
+            batches = pipeline.prefetch(map(make, range(step, stop)), depth=1)
+            with contextlib.closing(batches):
+                state, rates[2] = run_stage(train_step_stage2, batches, state, stop - step, 2, run)
     finally:
         bar.close()
-        if stage1_batches is not None:
-            stage1_batches.close()
-        if stage2_batches is not None:
-            stage2_batches.close()
         manager.close()
-    return TrainResult(state, workdir, last_checkpoint, rates, resumed_from, config)
+    return TrainResult(state, workdir, run.last_checkpoint, rates, resumed_from, config)
 
 
 def _rate(clock: tuple[int, float], step: int) -> float:

@@ -117,7 +117,7 @@ def _toy_state(train_config):
 def test_a_checkpoint_written_before_issue_13_restores_and_trains_on(tmp_path):
     """Step, params, scene centre, optimiser state and config of the old layout restore, and
     the next update equals the old code's third update (values printed by the old code)."""
-    from sgl_jax import checkpoint, train
+    from sgl_jax import checkpoint
     from sgl_jax.config import TrainConfig
 
     workdir = shutil.copytree(OLD_WORKDIR, tmp_path / "run")
@@ -136,7 +136,7 @@ def test_a_checkpoint_written_before_issue_13_restores_and_trains_on(tmp_path):
     np.testing.assert_allclose(variables["b"], [0.48237515], rtol=1e-7)
     np.testing.assert_allclose(state.params.scene_center, [0.1, 0.2, 0.3], rtol=1e-7)
     grads = {"params": {"w": jnp.array([-1.0, 2.0, 0.5]), "b": jnp.array([-0.5])}}
-    state, metrics = train._apply_gradients(state, grads, train_config, stage=1)
+    state, metrics = state.apply_gradients(grads)
     np.testing.assert_allclose(
         state.params.variables["params"]["w"], [0.98226708, -1.98628402, 2.99632502], rtol=1e-6
     )

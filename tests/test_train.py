@@ -52,7 +52,7 @@ def test_first_adam_step_moves_each_weight_by_the_learning_rate():
     )
     state = train.create_train_state(params, cfg)
     grads = {"params": {"w": jnp.array([0.5, -4.0, 1e-3])}}
-    new_state, update_metrics = train._apply_gradients(state, grads, cfg, stage=1)
+    new_state, update_metrics = state.apply_gradients(grads)
     grad_norm = update_metrics["grad_norm"]
     expected = np.array([1.0, -2.0, 3.0]) - 1e-2 * np.sign([0.5, -4.0, 1e-3])
     np.testing.assert_allclose(new_state.params.variables["params"]["w"], expected, rtol=1e-4)
@@ -75,8 +75,8 @@ def test_stage1_steps_lower_the_loss(tiny):
     batch = pipeline.make_batch(frames, config.data, 2, seed=0, step=0)
     state = _state(config, frames)
     losses = []
-    for step in range(8):
-        state, metrics = train.train_step_stage1(state, batch, train.step_key(0, step), config)
+    for _step in range(8):
+        state, metrics = train.train_step_stage1(state, batch, config)
         losses.append(float(metrics["loss"]))
     assert np.all(np.isfinite(losses))
     assert losses[-1] < 0.8 * losses[0], losses
@@ -104,15 +104,15 @@ def test_stage2_batches_and_steps_lower_the_loss(tiny, tmp_path):
     # Stage 2 starts from a briefly trained stage 1 (random coordinates give no RANSAC pose).
     state = _state(config, frames)
     first = pipeline.make_batch(frames, config.data, 2, seed=0, step=0)
-    for step in range(8):
-        state, _ = train.train_step_stage1(state, first, train.step_key(0, step), config)
-    state = train.start_stage(state, config.train, 2)
+    for _step in range(8):
+        state, _ = train.train_step_stage1(state, first, config)
     stage2 = dataclasses.replace(
         config, train=dataclasses.replace(config.train, stage2_learning_rate=3e-4)
     )
+    state = train.start_stage(state, stage2.train, 2)
     losses = []
-    for step in range(4):
-        state, metrics = train.train_step_stage2(state, batch, train.step_key(0, step), stage2)
+    for _step in range(4):
+        state, metrics = train.train_step_stage2(state, batch, stage2)
         losses.append(float(metrics["loss"]))
         assert np.isfinite(float(metrics["grad_norm"])) and float(metrics["grad_norm"]) > 0
     assert losses[-1] < losses[0], losses

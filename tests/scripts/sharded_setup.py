@@ -42,6 +42,6 @@ def run(mesh):
     else:
         state = sharding.replicate(state, mesh)
         placed = sharding.shard_batch(batch, mesh)
-    for step in range(2):
-        state, metrics = train.train_step_stage1(state, placed, train.step_key(0, step), config)
+    for _step in range(2):
+        state, metrics = train.train_step_stage1(state, placed, config)
     return state, metrics
