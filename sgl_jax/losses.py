@@ -2,8 +2,8 @@
 L_BA, L_all of the paper's section "Bundle Adjustment Training").
 
 Every function is pure, jit- and vmap-able and works on fixed shapes with masks. Per-image
-functions take one image's arrays; ``batch_*`` / :func:`stage1_loss` vmap them over a batch and
-average over images. Interpretations of the paper are listed in ``docs/DESIGN.md``.
+functions take one image's arrays; :func:`stage1_loss` vmaps them over a batch and averages
+over images. Interpretations of the paper are listed in ``docs/DESIGN.md``.
 
 Shapes (one image, ``h = H / 8``, ``w = W / 8``): ``coords [h, w, 3]`` predicted world point per
 patch, ``conf [h, w, 64]`` per-pixel confidence, ``coords_gt [h, w, 64, 3]`` and
@@ -298,28 +298,6 @@ def confidence_loss(
     chex.assert_axis_dimension(conf, 2, PAPER_PATCH_SIZE * PAPER_PATCH_SIZE)
     errors, _ = patch_reprojection_errors(coords, K, cam_to_world)
     return _confidence_terms(conf, errors, config)
-
-
-def batch_coordinate_loss(
-    coords: Array, coords_gt: Array, valid: Array, config: LossConfig = DEFAULT_CONFIG
-) -> Array:
-    """:func:`coordinate_loss` on a batch ([B, ...] inputs), mean over images."""
-    return jnp.mean(jax.vmap(lambda *a: coordinate_loss(*a, config))(coords, coords_gt, valid))
-
-
-def batch_reprojection_loss(
-    coords: Array, K: Array, cam_to_world: Array, config: LossConfig = DEFAULT_CONFIG
-) -> Array:
-    """:func:`reprojection_loss` on a batch ([B, ...] inputs), mean over images."""
-    return jnp.mean(jax.vmap(lambda *a: reprojection_loss(*a, config))(coords, K, cam_to_world))
-
-
-def batch_confidence_loss(
-    coords: Array, conf: Array, K: Array, cam_to_world: Array, config: LossConfig = DEFAULT_CONFIG
-) -> Array:
-    """:func:`confidence_loss` on a batch ([B, ...] inputs), mean over images."""
-    fn = jax.vmap(lambda *a: confidence_loss(*a, config))
-    return jnp.mean(fn(coords, conf, K, cam_to_world))
 
 
 def _stage1_image(coords, conf, coords_gt, valid, K, cam_to_world, has_depth, config):

@@ -316,7 +316,7 @@ def test_stage1_loss_combines_per_image_terms_and_metrics():
     np.testing.assert_allclose(loss_both, expected + 0.5 * 0.03 * repro1_np, rtol=1e-4)
 
 
-def test_stage1_gradient_is_finite_and_batch_helpers_average():
+def test_stage1_gradient_is_finite():
     rng = np.random.default_rng(5)
     coords, conf, batch, _ = loss_batch(rng)
     coords = coords.astype(np.float32)
@@ -325,29 +325,6 @@ def test_stage1_gradient_is_finite_and_batch_helpers_average():
         jnp.float32(coords), jnp.float32(conf)
     )
     assert all(np.all(np.isfinite(g)) and np.any(g != 0) for g in grads)
-    per_image = [
-        coordinate_loss(coords[i], batch["coords"][i], batch["valid"][i], CFG) for i in range(2)
-    ]
-    np.testing.assert_allclose(
-        jax.jit(losses.batch_coordinate_loss, static_argnums=-1)(
-            coords, batch["coords"], batch["valid"], CFG
-        ),
-        np.mean(per_image),
-        rtol=1e-6,
-    )
-    args = (batch["K"], batch["cam_to_world"])
-    per_image = [reprojection_loss(coords[i], args[0][i], args[1][i], CFG) for i in range(2)]
-    np.testing.assert_allclose(
-        jax.jit(losses.batch_reprojection_loss, static_argnums=-1)(coords, *args, CFG),
-        np.mean(per_image),
-        rtol=1e-6,
-    )
-    per_image = [confidence_loss(coords[i], conf[i], args[0][i], args[1][i], CFG) for i in range(2)]
-    np.testing.assert_allclose(
-        jax.jit(losses.batch_confidence_loss, static_argnums=-1)(coords, conf, *args, CFG),
-        np.mean(per_image),
-        rtol=1e-6,
-    )
 
 
 @pytest.mark.parametrize("count", [0, 1, 4, 7])
