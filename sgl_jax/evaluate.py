@@ -79,8 +79,7 @@ def _network_impl(params: SGLParams, images: jax.Array) -> tuple[jax.Array, jax.
 
 def _select_impl(conf: jax.Array, alphas: jax.Array) -> keypoints.Keypoints:
     """Keypoints ``[A, B, N, ...]`` of confidence maps ``[B, h, w, 64]`` for alphas ``[A]``."""
-    per_image = jax.vmap(keypoints.select_keypoints, in_axes=(0, None))
-    return jax.vmap(per_image, in_axes=(None, 0))(conf, alphas)
+    return jax.vmap(keypoints.select_batch, in_axes=(None, 0))(conf, alphas)
 
 
 # Module-level so the compile cache outlives one call (its size is what the tests check).

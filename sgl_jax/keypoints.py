@@ -1,6 +1,8 @@
 """Keypoint refinement and the dynamic threshold (paper Eqs. B_uv, Thresh and Fine_uv).
 
-Owns :class:`Keypoints` and :func:`select_keypoints`: from the confidence map ``[h, w, 64]``
+Owns :class:`Keypoints`, :func:`select_keypoints` and :func:`select_batch` (the one batched
+selection: training, evaluation, localization and the tools call it): from the confidence map
+``[h, w, 64]``
 of one image, every patch gets its refined 2D position Fine_uv = Coarse_uv + B_uv (B_uv the
 argmax channel as an (x, y) offset inside the 8x8 patch, reported as that pixel's *centre*, see
 :mod:`sgl_jax.geometry`), its confidence c_uv = max over the 64 channels, and a keep flag
@@ -51,3 +53,11 @@ def select_keypoints(conf: jax.Array, alpha: float | jax.Array) -> Keypoints:
         offsets=offsets,
         threshold=threshold,
     )
+
+
+def select_batch(conf: jax.Array, alpha: float | jax.Array) -> Keypoints:
+    """:func:`select_keypoints` of every image of ``conf [B, h, w, P*P]`` at one ``alpha``;
+    every field gets the leading axis B. ``jax.vmap(select_batch, in_axes=(None, 0))`` gives
+    ``[A, B, ...]`` for alphas ``[A]``."""
+    chex.assert_rank(conf, 4)
+    return jax.vmap(select_keypoints, in_axes=(0, None))(conf, alpha)

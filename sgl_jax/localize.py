@@ -159,7 +159,7 @@ def prepare_image(
 
 @jax.jit
 def _select(conf: jax.Array, alpha: jax.Array) -> keypoints.Keypoints:
-    return jax.vmap(keypoints.select_keypoints, in_axes=(0, None))(conf, alpha)
+    return keypoints.select_batch(conf, alpha)
 
 
 def solve_batch(

@@ -37,7 +37,7 @@ class BundleView(NamedTuple):
 @jax.jit
 def _keypoints(params: model.SGLParams, images: jax.Array, alpha: jax.Array):
     _, conf = model.apply(params, images)
-    return jax.vmap(keypoints.select_keypoints, in_axes=(0, None))(conf, alpha)
+    return keypoints.select_batch(conf, alpha)
 
 
 def kept_patches(params: model.SGLParams, images: np.ndarray, alpha: float) -> np.ndarray:

@@ -195,8 +195,7 @@ def _flat_images(batch: dict) -> jax.Array:
 def _select(conf: jax.Array, config: Config) -> keypoints.Keypoints:
     """Keypoints of every image of ``conf [M, h, w, 64]`` (constant: selection is discrete)."""
     alpha = jnp.asarray(config.selection.alpha, jnp.float32)
-    select = jax.vmap(lambda c: keypoints.select_keypoints(c, alpha))
-    return select(jax.lax.stop_gradient(conf))
+    return keypoints.select_batch(jax.lax.stop_gradient(conf), alpha)
 
 
 @functools.partial(jax.jit, static_argnames=("config",))

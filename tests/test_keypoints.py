@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from sgl_jax import keypoints
 from sgl_jax.keypoints import select_keypoints
 
 
@@ -64,3 +65,16 @@ def test_vmap_over_images_and_alphas():
 def test_rejects_non_square_channels():
     with pytest.raises(ValueError, match="P\\*P channels"):
         select_keypoints(jnp.zeros((2, 2, 60)), 0.5)
+
+
+def test_select_batch_is_select_keypoints_per_image_and_vmaps_over_alphas():
+    conf = np.random.default_rng(3).random((3, 2, 4, 64)).astype(np.float32)
+    batch = keypoints.select_batch(conf, 0.5)
+    for i in range(3):
+        one = keypoints.select_keypoints(conf[i], 0.5)
+        for got, want in zip(batch, one, strict=True):
+            np.testing.assert_array_equal(got[i], want)
+    alphas = jnp.array([0.0, 0.5, 1.0])
+    swept = jax.vmap(keypoints.select_batch, in_axes=(None, 0))(conf, alphas)
+    assert swept.mask.shape == (3, 3, 8)
+    np.testing.assert_array_equal(swept.mask[1], batch.mask)
