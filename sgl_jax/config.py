@@ -172,6 +172,7 @@ class TrainConfig:
     seed: int = 0
     weight_decay: float = 0.0  # AdamW decoupled weight decay
     final_lr_fraction: float = 0.05  # cosine decay ends at this fraction of the peak rate
+    ema_decay: float = 0.0  # > 0: each stage ends on this exponential moving average of its params
     stage2_warmup_steps: int = 20
     grad_clip_norm: float = 10.0  # global-norm gradient clipping
     stage2_regularizer_weight: float = 1.0  # weight of the stage-1 loss inside stage 2

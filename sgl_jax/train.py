@@ -76,6 +76,46 @@ class TrainState:
             "learning_rate": self.schedule(self.step),
         }
 
+    def averaged(self) -> TrainState:
+        """This state with its params replaced by their moving average (``train.ema_decay``;
+        the state itself where the optimiser keeps none)."""
+        average = _params_average(self.opt_state)
+        if average is None:
+            return self
+        average = jax.tree_util.tree_map(jnp.copy, average)  # unaliased, as in init
+        return self.replace(params=self.params.replace(variables=average))
+
+
+class ParamsAverage(NamedTuple):
+    """State of :func:`params_average`: the moving average of the params (their tree)."""
+
+    average: Any
+
+
+def params_average(decay: float) -> optax.GradientTransformation:
+    """Keeps ``average <- decay * average + (1 - decay) * (params + updates)`` after every
+    update in its state and passes the updates through unchanged (Polyak averaging; the
+    average starts at the initial params)."""
+
+    def init(params):
+        # A copy: the state must not alias the params, which the steps donate.
+        return ParamsAverage(average=jax.tree_util.tree_map(jnp.copy, params))
+
+    def update(updates, state, params):
+        new_params = optax.apply_updates(params, updates)
+        average = jax.tree_util.tree_map(
+            lambda a, p: decay * a + (1.0 - decay) * p, state.average, new_params
+        )
+        return updates, ParamsAverage(average=average)
+
+    return optax.GradientTransformation(init, update)
+
+
+def _params_average(opt_state: optax.OptState) -> Any | None:
+    if isinstance(opt_state, tuple) and opt_state and isinstance(opt_state[-1], ParamsAverage):
+        return opt_state[-1].average
+    return None
+
 
 def stage_steps(config: TrainConfig, stage: int) -> int:
     """Number of steps of ``stage`` (1 or 2)."""
@@ -111,7 +151,8 @@ def make_optimizer(config: TrainConfig, stage: int) -> optax.GradientTransformat
     Both stages use the same chain, so their optimiser states have one tree structure and a
     checkpoint of either stage restores into the same target. The chain runs on the params
     flattened into one vector (``optax.flatten``): one fused update instead of one per leaf,
-    which measured 35% less XLA compile time of the whole stage-1 step on CPU. Cached: a train
+    which measured 35% less XLA compile time of the whole stage-1 step on CPU. With
+    ``ema_decay > 0`` a :func:`params_average` follows it. Cached: a train
     state holds its optimiser as static data, and one object per (config, stage) lets every
     state of that stage reuse the compiled steps.
     """
@@ -119,7 +160,10 @@ def make_optimizer(config: TrainConfig, stage: int) -> optax.GradientTransformat
         optax.clip_by_global_norm(config.grad_clip_norm),
         optax.adamw(learning_rate_schedule(config, stage), weight_decay=config.weight_decay),
     )
-    return optax.flatten(chain)
+    if config.ema_decay <= 0.0:
+        return optax.flatten(chain)
+    # Outside the flattening so that the average is a params tree (TrainState.averaged).
+    return optax.chain(optax.flatten(chain), params_average(config.ema_decay))
 
 
 @functools.cache
@@ -504,8 +548,10 @@ def run_stage(
     metrics stay on the device except at log steps (every ``log_every``, the run's first step,
     the stage's last step and every checkpoint step): there they are fetched, checked for
     NaN/Inf (:class:`TrainingDiverged`) and written to ``metrics.jsonl``, so every checkpoint
-    is finite. Checkpoints every ``checkpoint_every`` steps and at the stage's end; test
-    evaluations every ``eval_every`` steps and at the run's last step. The rate counts from the
+    is finite. Checkpoints every ``checkpoint_every`` steps and at the stage's end, where the
+    params become their moving average if the optimiser keeps one (``train.ema_decay``; test
+    evaluations use the average too); test evaluations every ``eval_every`` steps and at the
+    run's last step. The rate counts from the
     end of the stage's first (compiling) step and leaves out the test evaluations.
     """
     tcfg = run.config.train
@@ -520,6 +566,8 @@ def run_stage(
         if step == first + 1:
             clock = (step, time.perf_counter())
         run.bar.update(1)
+        if step == stage_end:  # the stage ends on its averaged params (train.ema_decay)
+            state = state.averaged()
         save = step % tcfg.checkpoint_every == 0 or step == stage_end
         if step % tcfg.log_every == 0 or step == run.first_step + 1 or save:
             values = _finite_or_raise(metrics, step - 1, stage, run.manager)
@@ -531,7 +579,7 @@ def run_stage(
             run.last_checkpoint = checkpoint.save_checkpoint(run.manager, state, run.config)
         if run.probe is not None and (step % tcfg.eval_every == 0 or step == total):
             evaluated = time.perf_counter()
-            row = run.probe.evaluate(state.params)
+            row = run.probe.evaluate(state.averaged().params)
             spent = time.perf_counter() - evaluated
             run.clock.excluded_s += spent  # time-to-accuracy counts training only
             clock = (clock[0], clock[1] + spent)

@@ -49,8 +49,11 @@ def _leaves(state):
     return [np.asarray(x) for x in jax.tree_util.tree_leaves(state.params.variables)]
 
 
-def test_stopped_and_resumed_run_equals_unbroken_run(scene, tmp_path):
-    config = _config()
+@pytest.mark.parametrize("ema_decay", [0.0, 0.5])
+def test_stopped_and_resumed_run_equals_unbroken_run(scene, tmp_path, ema_decay):
+    """Also with a moving average of the params (``train.ema_decay``), which the optimiser
+    state carries through the checkpoint and each stage ends on."""
+    config = _config(ema_decay=ema_decay)
     unbroken = train.train(config, scene, tmp_path / "unbroken", progress=False)
     # Stop after step 4 (the first stage-2 step); the newest checkpoint is step 3, so the
     # resumed run redoes step 4, including the stage-2 optimiser reset.
@@ -66,6 +69,10 @@ def test_stopped_and_resumed_run_equals_unbroken_run(scene, tmp_path):
         for a, b in zip(_leaves(unbroken.state), _leaves(broken.state), strict=True)
     )
     assert moved > 0  # step 5 changed the params, so the equality above is not vacuous
+    if ema_decay:  # the run ended on stage 2's average, which differs from its raw params
+        average = resumed.state.opt_state[-1].average
+        for a, b in zip(_leaves(resumed.state), jax.tree_util.tree_leaves(average), strict=True):
+            np.testing.assert_array_equal(a, b)
     # keep_checkpoints=2: steps 3 and 5 remain; the saved config sits beside them.
     steps = sorted(int(p.name) for p in (tmp_path / "broken" / "checkpoints").iterdir())
     assert steps == [3, 5]

@@ -60,6 +60,44 @@ def test_first_adam_step_moves_each_weight_by_the_learning_rate():
     assert int(new_state.step) == 1
 
 
+def test_params_average_follows_the_numpy_recursion_and_is_off_by_default():
+    """``ema_decay``: the optimiser state holds avg_k = d avg_{k-1} + (1 - d) p_k, avg_0 = p_0;
+    ``averaged()`` swaps it in. Off (0), the optimiser is the plain one and averaged() is a
+    no-op, so checkpoints written without it keep their tree."""
+    decay = 0.75
+    cfg = TrainConfig(learning_rate=1e-2, warmup_steps=0, stage1_steps=10, ema_decay=decay)
+    params = model.SGLParams(
+        variables={"params": {"w": jnp.array([1.0, -2.0, 3.0]), "b": jnp.array([0.5])}},
+        scene_center=jnp.zeros(3),
+        config=ModelConfig(width=0.125),
+    )
+    state = train.create_train_state(params, cfg)
+    grads = [
+        {"params": {"w": jnp.array(g[:3]), "b": jnp.array(g[3:])}}
+        for g in ([0.5, -4.0, 1.0, 2.0], [-1.0, 1.0, 0.3, -0.2], [0.2, 0.1, -3.0, 1.0])
+    ]
+    expected = {k: np.asarray(v) for k, v in params.variables["params"].items()}
+    for g in grads:
+        state, _ = jax.jit(lambda s, g: s.apply_gradients(g))(state, g)
+        for k in expected:
+            raw = np.asarray(state.params.variables["params"][k])
+            expected[k] = decay * expected[k] + (1 - decay) * raw
+    averaged = state.averaged()
+    for k in expected:
+        np.testing.assert_allclose(averaged.params.variables["params"][k], expected[k], rtol=1e-6)
+        assert not np.allclose(
+            averaged.params.variables["params"][k], state.params.variables["params"][k]
+        )
+    assert int(averaged.step) == int(state.step) == 3
+
+    plain = train.create_train_state(params, dataclasses.replace(cfg, ema_decay=0.0))
+    assert plain.averaged() is plain
+    structure = jax.tree_util.tree_structure
+    assert structure(plain.opt_state) == structure(
+        train.make_optimizer(cfg, 1).init(params.variables)[0]
+    )
+
+
 def _state(config: Config, frames) -> train.TrainState:
     from sgl_jax.data import targets
 
