@@ -1,11 +1,12 @@
 """Batch evaluation of a scene: per-frame pose errors, the paper's summary, the alpha sweep.
 
 Owns the evaluation loop. A background thread loads test frames and packs them into
-fixed-size batches (the last one padded with blank images and masked, so the jitted network
-compiles once); the network forward (``model.apply``) runs jit-compiled per batch; keypoint
-selection (``keypoints.select_keypoints``) runs jitted and vmapped over the batch and over
-every alpha at once; PnP+RANSAC (``pnp.solve_pnp_ransac_host``, OpenCV) runs per image on a
-host thread pool. Errors and summaries come from :mod:`sgl_jax.metrics`.
+fixed-size batches (the last one padded with blank images and masked, so the jitted call
+compiles once); each batch is one jitted call: the network forward (``model.apply``), keypoint
+selection (``keypoints.select_keypoints``, vmapped over the batch and over every alpha at once)
+and PnP+RANSAC (``pnp.solve_pnp_ransac``: one host callback that solves every image and alpha
+of the batch on ``EvalConfig.pnp_workers`` threads). Errors and summaries come from
+:mod:`sgl_jax.metrics`.
 
 Public API (``bin/eval`` and the end of ``bin/train`` call these)::
 
@@ -47,12 +48,12 @@ listed under ``"skipped"``. Neither stops the run.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import sys
 import time
 from collections.abc import Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -73,18 +74,42 @@ class EvaluationError(RuntimeError):
     """A scene or frame that cannot be evaluated; the message names it and the problem."""
 
 
-def _network_impl(params: SGLParams, images: jax.Array) -> tuple[jax.Array, jax.Array]:
-    return model.apply(params, images)
+class _Localized(NamedTuple):
+    """One batch of :func:`_localize`, every array with leading axes ``[A, B]`` (alphas,
+    images) except ``conf``: the poses, each problem's PnP time and the wall time of the host
+    call that solved the batch (ms), the kept patches, and the confidence maps [B, h, w, 64]."""
+
+    pose: pnp.PnPResult
+    solve_ms: jax.Array
+    call_ms: jax.Array
+    kept: jax.Array
+    pixels: jax.Array
+    mask: jax.Array
+    conf: jax.Array
 
 
-def _select_impl(conf: jax.Array, alphas: jax.Array) -> keypoints.Keypoints:
-    """Keypoints ``[A, B, N, ...]`` of confidence maps ``[B, h, w, 64]`` for alphas ``[A]``."""
-    return jax.vmap(keypoints.select_batch, in_axes=(None, 0))(conf, alphas)
+def _localize_impl(
+    params: SGLParams,
+    images: jax.Array,
+    K: jax.Array,
+    alphas: jax.Array,
+    pnp_config: config_lib.PnPConfig,
+    workers: int,
+) -> _Localized:
+    """``images [B, H, W, 3]`` uint8, ``K [B, 3, 3]``, ``alphas [A]``: network, selection for
+    every alpha and PnP for every (alpha, image), the last in one host callback."""
+    coords, conf = model.apply(params, images)
+    points = coords.reshape(coords.shape[0], -1, 3)
+    kp = jax.vmap(keypoints.select_batch, in_axes=(None, 0))(conf, alphas)
+    solve = functools.partial(pnp.solve_pnp_ransac_timed, config=pnp_config, workers=workers)
+    per_alpha = jax.vmap(jax.vmap(solve), in_axes=(None, 0, 0, None))
+    pose, solve_ms, call_ms = per_alpha(points, kp.pixels, kp.mask, K)
+    kept = jnp.sum(kp.mask, axis=-1)
+    return _Localized(pose, solve_ms, call_ms, kept, kp.pixels, kp.mask, conf)
 
 
 # Module-level so the compile cache outlives one call (its size is what the tests check).
-_network = jax.jit(_network_impl)
-_select = jax.jit(_select_impl)
+_localize = jax.jit(_localize_impl, static_argnames=("pnp_config", "workers"))
 
 
 class _Batch(NamedTuple):
@@ -195,51 +220,39 @@ def _run(
         _batches(frames, batch_size, params.config.patch_size, unusable), config.eval.prefetch
     )
     bar = progress_bar(total=len(frames), desc="evaluate", unit="frame", disable=not progress)
-    # OpenCV releases the GIL, so images of a batch solve PnP in parallel (results do not
-    # depend on the order: RANSAC is seeded per call).
-    pool = ThreadPoolExecutor(max_workers=max(1, config.eval.pnp_workers))
     start = None
     try:
         for batch in batches:
+            args = (params, batch.images, batch.K.astype(np.float32), alpha_array)
+            static = (config.pnp, config.eval.pnp_workers)
             if start is None:
                 # Compile outside the timed region: frames/s is the steady-state throughput.
-                jax.block_until_ready(_select(_network(params, batch.images)[1], alpha_array))
+                jax.block_until_ready(_localize(*args, *static))
                 start = time.perf_counter()
             t0 = time.perf_counter()
-            coords, conf = _network(params, batch.images)
-            kp = _select(conf, alpha_array)
-            coords, pixels, mask = jax.device_get(
-                (coords.reshape(coords.shape[0], -1, 3), kp.pixels, kp.mask)
+            out = jax.device_get(
+                _localize(*args, *static)._replace(pixels=None, mask=None, conf=None)
             )
-            network_ms = 1000.0 * (time.perf_counter() - t0) / batch.count
-
-            jobs = [(row, a) for row in range(batch.count) for a in range(len(alphas))]
-            solved = pool.map(
-                _timed_pnp,
-                [coords[row] for row, _ in jobs],
-                [pixels[a, row] for row, a in jobs],
-                [mask[a, row] for row, a in jobs],
-                [batch.K[row] for row, _ in jobs],
-                [config.pnp] * len(jobs),
-            )
-            for (row, a), (result, pnp_ms) in zip(jobs, solved, strict=True):
-                kept = int(mask[a, row].sum())
-                records[a].append(
-                    frame_record(
-                        batch.names[row],
-                        batch.indices[row],
-                        batch.gt[row],
-                        result,
-                        kept,
-                        network_ms,
-                        pnp_ms,
+            batch_ms = 1000.0 * (time.perf_counter() - t0)
+            network_ms = max(batch_ms - float(out.call_ms.flat[0]), 0.0) / batch.count
+            for a in range(len(alphas)):
+                for row in range(batch.count):
+                    pose = jax.tree_util.tree_map(lambda x, a=a, row=row: x[a, row], out.pose)
+                    records[a].append(
+                        frame_record(
+                            batch.names[row],
+                            batch.indices[row],
+                            batch.gt[row],
+                            pose,
+                            int(out.kept[a, row]),
+                            network_ms,
+                            float(out.solve_ms[a, row]),
+                        )
                     )
-                )
             bar.update(batch.count)
     finally:
         batches.close()
         bar.close()
-        pool.shutdown(wait=True, cancel_futures=True)
     if start is None:
         raise EvaluationError(f"no test frame of {len(frames)} could be loaded: {unusable[:3]}")
     elapsed = time.perf_counter() - start
@@ -281,12 +294,6 @@ def print_bad_frames(result: dict, name: str, stream: Any = None) -> None:
             print(f"{name}: {len(bad)} bad test frame(s) {what}:", file=stream)
             for record in bad:
                 print(f"  {record['name']}: {record['error']}", file=stream)
-
-
-def _timed_pnp(points3d, points2d, mask, K, config) -> tuple[pnp.PnPResult, float]:
-    start = time.perf_counter()
-    result = pnp.solve_pnp_ransac_host(points3d, points2d, mask, K, config)
-    return result, 1000.0 * (time.perf_counter() - start)
 
 
 def frame_record(
@@ -622,11 +629,17 @@ def write_figures(
     picked = [loaded[i] for i in np.linspace(0, len(loaded) - 1, count).round().astype(int)]
     subset = [frames[record["index"]] for record in picked]
     alpha = jnp.asarray([result["alpha"]], jnp.float32)
-    # The evaluation's own jitted network and selection, at its batch size: no new compile.
+    # The evaluation's own jitted call at its batch size (PnP of these few frames included).
     for batch in _batches(subset, result["batch_size"], params.config.patch_size, []):
-        _, conf = _network(params, batch.images)
-        kp = _select(conf, alpha)
-        conf, pixels, mask = jax.device_get((conf, kp.pixels[0], kp.mask[0]))
+        out = _localize(
+            params,
+            batch.images,
+            batch.K.astype(np.float32),
+            alpha,
+            config.pnp,
+            config.eval.pnp_workers,
+        )
+        conf, pixels, mask = jax.device_get((out.conf, out.pixels[0], out.mask[0]))
         for row, position in enumerate(batch.indices):
             record = picked[position]
             paths.append(

@@ -9,7 +9,7 @@ Owns what ``bin/localize`` and the exported model (:mod:`sgl_jax.export`) share:
   unchanged, as ``sgl_jax.predict`` does). Poses do not depend on the resize.
 - :func:`solve_batch`: network outputs ``[B, h, w, ...]`` to poses: keypoint selection
   (:func:`sgl_jax.keypoints.select_keypoints`, jitted and vmapped) and OpenCV PnP + RANSAC on
-  the host (:func:`sgl_jax.pnp.solve_pnp_ransac_host`).
+  the host (:func:`sgl_jax.pnp.solve_batch_host`, the batch on a thread pool).
 - :func:`localize_items`: a stream of (name, image, K) items through any ``network(images
   [B, H, W, 3] uint8) -> (coords, conf)`` in fixed-size batches (padded, so each image size
   compiles once); an item that failed to load passes through as a failure line.
@@ -178,9 +178,13 @@ def solve_batch(
     points, pixels, mask, confidence = jax.device_get(
         (jnp.reshape(coords, (coords.shape[0], -1, 3)), kp.pixels, kp.mask, kp.confidence)
     )
+    count = len(names)
+    poses, _ = pnp.solve_batch_host(
+        points[:count], pixels[:count], mask[:count], np.asarray(Ks)[:count], pnp_config
+    )
     results = []
     for row, name in enumerate(names):
-        pose = pnp.solve_pnp_ransac_host(points[row], pixels[row], mask[row], Ks[row], pnp_config)
+        pose = jax.tree_util.tree_map(lambda x, row=row: x[row], poses)
         kept = int(mask[row].sum())
         if not bool(pose.success):
             results.append(failure(name, "PnP + RANSAC found no pose", 0, kept))

@@ -1,20 +1,25 @@
 """Camera pose from 2D-3D correspondences: OpenCV PnP + RANSAC on the host.
 
 Owns :class:`PnPResult`, :func:`solve_pnp_ransac_host` (NumPy in, NumPy out, never raises on
-bad correspondences) and :func:`solve_pnp_ransac`, its traced twin that reaches the host
-through ``jax.pure_callback`` (works under ``jax.jit`` and, one problem at a time, under
-``jax.vmap``). Steps: ``cv2.solvePnPRansac`` with the minimal solver named by
-``PnPConfig.ransac_method``, then ``cv2.solvePnPRefineLM`` on the RANSAC inliers and again on
-the correspondences within each ``PnPConfig.refine_shrink`` fraction of the threshold in turn,
-then the inlier mask recomputed from the refined pose (reprojection error below the threshold
-and in front of the camera) over all valid correspondences. Too few valid points, a degenerate
-set or an OpenCV failure gives ``success = False``, the identity pose and an empty inlier mask.
-Poses are world-to-camera (see :mod:`sgl_jax.geometry`); 2D points are pixel-centre
-coordinates, as :func:`sgl_jax.keypoints.select_keypoints` returns them.
+bad correspondences), :func:`solve_batch_host` (the same over a batch of problems, on a thread
+pool: the one host driver every batched caller uses) and :func:`solve_pnp_ransac`, its traced
+twin that reaches the host through ``jax.pure_callback`` (works under ``jax.jit``; under
+``jax.vmap`` one host call solves the whole batch with :func:`solve_batch_host`).
+
+Steps: ``cv2.solvePnPRansac`` with the minimal solver named by ``PnPConfig.ransac_method``,
+then ``cv2.solvePnPRefineLM`` on the RANSAC inliers and again on the correspondences within
+each ``PnPConfig.refine_shrink`` fraction of the threshold in turn, then the inlier mask
+recomputed from the refined pose (reprojection error below the threshold and in front of the
+camera) over all valid correspondences. Too few valid points, a degenerate set or an OpenCV
+failure gives ``success = False``, the identity pose and an empty inlier mask. Poses are world-
+to-camera (see :mod:`sgl_jax.geometry`); 2D points are pixel-centre coordinates, as
+:func:`sgl_jax.keypoints.select_keypoints` returns them.
 """
 
 from __future__ import annotations
 
+import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import chex
@@ -25,6 +30,7 @@ import numpy as np
 
 from sgl_jax.config import PnPConfig
 
+DEFAULT_WORKERS = 4  # host threads of a batched solve (OpenCV releases the GIL)
 RANSAC_METHODS = {
     "p3p": cv2.SOLVEPNP_P3P,
     "ap3p": cv2.SOLVEPNP_AP3P,
@@ -145,18 +151,73 @@ def solve_pnp_ransac_host(
     )
 
 
-def solve_pnp_ransac(
+def solve_batch_host(
+    points3d: np.ndarray,
+    points2d: np.ndarray,
+    mask: np.ndarray,
+    K: np.ndarray,
+    config: PnPConfig | None = None,
+    workers: int = DEFAULT_WORKERS,
+) -> tuple[PnPResult, np.ndarray]:
+    """:func:`solve_pnp_ransac_host` over any leading batch shape ``S``, on a thread pool.
+
+    ``points3d [*S, N, 3]``, ``points2d [*S, N, 2]``, ``mask [*S, N]``, ``K [*S, 3, 3]``;
+    returns a :class:`PnPResult` of float64 arrays with leading shape ``S`` and each problem's
+    solve time in ms ``[*S]``. OpenCV releases the GIL, so ``workers`` threads solve in
+    parallel; the results do not depend on their number or order (RANSAC is seeded per call).
+    """
+    config = config or PnPConfig()
+    points3d, points2d = np.asarray(points3d), np.asarray(points2d)
+    mask, K = np.asarray(mask), np.asarray(K)
+    shape = points3d.shape[:-2]
+    n = points3d.shape[-2]
+    if points2d.shape[:-1] != shape + (n,) or mask.shape != shape + (n,):
+        raise ValueError(
+            f"points3d {points3d.shape}, points2d {points2d.shape} and mask {mask.shape} "
+            "must share the batch shape and N"
+        )
+    K = np.broadcast_to(K, shape + (3, 3))
+    problems = (
+        points3d.reshape(-1, n, 3),
+        points2d.reshape(-1, n, 2),
+        mask.reshape(-1, n),
+        K.reshape(-1, 3, 3),
+    )
+
+    def timed(index: int) -> tuple[PnPResult, float]:
+        start = time.perf_counter()
+        result = solve_pnp_ransac_host(*(a[index] for a in problems), config)
+        return result, 1000.0 * (time.perf_counter() - start)
+
+    count = problems[0].shape[0]
+    if workers <= 1 or count <= 1:
+        solved = [timed(i) for i in range(count)]
+    else:
+        with ThreadPoolExecutor(max_workers=min(workers, count)) as pool:
+            solved = list(pool.map(timed, range(count)))
+    if not solved:  # an empty batch: arrays of the right shapes and dtypes, no rows
+        template = _failure(n)
+        empty = [np.zeros(shape + np.shape(f), np.asarray(f).dtype) for f in template]
+        return PnPResult(*empty), np.zeros(shape)
+    results = [result for result, _ in solved]
+    fields = [
+        np.stack(values).reshape(shape + np.shape(values[0]))
+        for values in zip(*results, strict=True)
+    ]
+    return PnPResult(*fields), np.asarray([ms for _, ms in solved]).reshape(shape)
+
+
+def solve_pnp_ransac_timed(
     points3d: jax.Array,
     points2d: jax.Array,
     mask: jax.Array,
     K: jax.Array,
     config: PnPConfig | None = None,
-) -> PnPResult:
-    """:func:`solve_pnp_ransac_host` callable from traced code; float32 pose, fixed shapes.
-
-    ``points3d [N, 3]``, ``points2d [N, 2]``, ``mask [N]`` bool, ``K [3, 3]``; ``config`` is
-    static. Under ``jax.vmap`` the host solves the batch's problems one after another.
-    """
+    workers: int = DEFAULT_WORKERS,
+) -> tuple[PnPResult, jax.Array, jax.Array]:
+    """:func:`solve_pnp_ransac` that also returns each problem's solve time in ms ``[]`` and
+    the wall time of the host call that solved it ``[]`` (the same for all problems of a
+    batch), for evaluation's timings."""
     config = config or PnPConfig()
     chex.assert_rank([points3d, points2d, mask, K], [2, 2, 1, 2])
     chex.assert_shape(K, (3, 3))
@@ -164,24 +225,37 @@ def solve_pnp_ransac(
     chex.assert_shape([points3d, points2d, mask], [(n, 3), (n, 2), (n,)])
 
     def host(p3, p2, m, k):
-        result = solve_pnp_ransac_host(p3, p2, m, k, config)
-        return PnPResult(
-            R=np.asarray(result.R, np.float32),
-            t=np.asarray(result.t, np.float32),
-            cam_to_world=np.asarray(result.cam_to_world, np.float32),
-            inlier_mask=np.asarray(result.inlier_mask, bool),
-            num_inliers=np.asarray(result.num_inliers, np.int32),
-            success=np.asarray(result.success, bool),
+        start = time.perf_counter()
+        result, solve_ms = solve_batch_host(p3, p2, m, k, config, workers)
+        call_ms = np.full(solve_ms.shape, 1000.0 * (time.perf_counter() - start), np.float32)
+        as_f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
+        return (
+            PnPResult(
+                R=as_f32(result.R),
+                t=as_f32(result.t),
+                cam_to_world=as_f32(result.cam_to_world),
+                inlier_mask=np.asarray(result.inlier_mask, bool),
+                num_inliers=np.asarray(result.num_inliers, np.int32),
+                success=np.asarray(result.success, bool),
+            ),
+            as_f32(solve_ms),
+            call_ms,
         )
 
-    shapes = PnPResult(
-        R=jax.ShapeDtypeStruct((3, 3), jnp.float32),
-        t=jax.ShapeDtypeStruct((3,), jnp.float32),
-        cam_to_world=jax.ShapeDtypeStruct((4, 4), jnp.float32),
-        inlier_mask=jax.ShapeDtypeStruct((n,), jnp.bool_),
-        num_inliers=jax.ShapeDtypeStruct((), jnp.int32),
-        success=jax.ShapeDtypeStruct((), jnp.bool_),
+    shapes = (
+        PnPResult(
+            R=jax.ShapeDtypeStruct((3, 3), jnp.float32),
+            t=jax.ShapeDtypeStruct((3,), jnp.float32),
+            cam_to_world=jax.ShapeDtypeStruct((4, 4), jnp.float32),
+            inlier_mask=jax.ShapeDtypeStruct((n,), jnp.bool_),
+            num_inliers=jax.ShapeDtypeStruct((), jnp.int32),
+            success=jax.ShapeDtypeStruct((), jnp.bool_),
+        ),
+        jax.ShapeDtypeStruct((), jnp.float32),
+        jax.ShapeDtypeStruct((), jnp.float32),
     )
+    # broadcast_all: under vmap the host gets the whole batch at once (every argument with
+    # the full batch shape) and solves it on its thread pool.
     return jax.pure_callback(
         host,
         shapes,
@@ -189,5 +263,22 @@ def solve_pnp_ransac(
         points2d.astype(jnp.float32),
         mask.astype(jnp.bool_),
         K.astype(jnp.float32),
-        vmap_method="sequential",
+        vmap_method="broadcast_all",
     )
+
+
+def solve_pnp_ransac(
+    points3d: jax.Array,
+    points2d: jax.Array,
+    mask: jax.Array,
+    K: jax.Array,
+    config: PnPConfig | None = None,
+    workers: int = DEFAULT_WORKERS,
+) -> PnPResult:
+    """:func:`solve_pnp_ransac_host` callable from traced code; float32 pose, fixed shapes.
+
+    ``points3d [N, 3]``, ``points2d [N, 2]``, ``mask [N]`` bool, ``K [3, 3]``; ``config`` and
+    ``workers`` are static. Under ``jax.vmap`` (any number of times) one host call receives
+    the whole batch and solves it with :func:`solve_batch_host` on ``workers`` threads.
+    """
+    return solve_pnp_ransac_timed(points3d, points2d, mask, K, config, workers)[0]

@@ -255,22 +255,19 @@ def stage2_forward(
 def host_initial_poses(
     points: np.ndarray, kps: keypoints.Keypoints, K: np.ndarray, config: Config
 ) -> InitialPoses:
-    """Part (b): OpenCV PnP+RANSAC per image on the host (``pnp.solve_pnp_ransac_host``).
+    """Part (b): OpenCV PnP+RANSAC of every image on the host (``pnp.solve_batch_host``, the
+    driver the callback of ``stage2_pnp="callback"`` uses too).
 
     ``points [M, N, 3]``, keypoints with leading axis M, ``K [M, 3, 3]``; returns numpy arrays
     with leading axis M (reshape to [B, n] before the update).
     """
     points, pixels, mask = (np.asarray(a) for a in (points, kps.pixels, kps.mask))
-    K = np.asarray(K, np.float64)
-    results = [
-        pnp.solve_pnp_ransac_host(points[m], pixels[m], mask[m], K[m], config.pnp)
-        for m in range(points.shape[0])
-    ]
+    result, _ = pnp.solve_batch_host(points, pixels, mask, np.asarray(K, np.float64), config.pnp)
     return InitialPoses(
-        R=np.stack([r.R for r in results]).astype(np.float32),
-        t=np.stack([r.t for r in results]).astype(np.float32),
-        inliers=np.stack([r.inlier_mask for r in results]).astype(bool),
-        success=np.stack([r.success for r in results]).astype(bool),
+        R=result.R.astype(np.float32),
+        t=result.t.astype(np.float32),
+        inliers=result.inlier_mask.astype(bool),
+        success=result.success.astype(bool),
     )
 
 
@@ -361,8 +358,9 @@ def train_step_stage2(
 
     ``config.train.stage2_pnp == "host"``: (a) :func:`stage2_forward`, (b) OpenCV RANSAC on
     the host, (c) :func:`stage2_update`; ``"callback"``: (c) alone with RANSAC inside it
-    through ``jax.pure_callback`` (one forward pass fewer, but the callback serialises the
-    device on the host). ``state`` is donated.
+    through ``jax.pure_callback`` (one forward pass fewer; the device waits while the host
+    solves). Both solve the batch's images with ``pnp.solve_batch_host``. ``state`` is
+    donated.
     """
     mode = config.train.stage2_pnp
     if mode == "callback":

@@ -61,10 +61,10 @@ def _config(**pnp):
 
 def test_padded_last_batch_matches_unbatched_predict(params, frames):
     config = _config()
-    before = evaluate._network._cache_size()
+    before = evaluate._localize._cache_size()
     result = evaluate.evaluate_scene(params, frames, config, batch_size=BATCH, progress=False)
     # One compile for three batches, the padded last one included.
-    assert evaluate._network._cache_size() == before + 1
+    assert evaluate._localize._cache_size() == before + 1
     assert [r["name"] for r in result["frames"]] == frames.names
     assert any(r["success"] for r in result["frames"])
     for record in result["frames"]:
@@ -79,7 +79,7 @@ def test_padded_last_batch_matches_unbatched_predict(params, frames):
             np.testing.assert_allclose(record["cam_to_world"], expected.cam_to_world, atol=1e-3)
     # Evaluating again (other frame count, same batch size) reuses the compiled network.
     evaluate.evaluate_scene(params, [frames[0]], config, batch_size=BATCH, progress=False)
-    assert evaluate._network._cache_size() == before + 1
+    assert evaluate._localize._cache_size() == before + 1
 
 
 def test_errors_follow_the_predicted_pose(params, frames):
@@ -110,23 +110,24 @@ def test_failed_pnp_counts_as_failure(params, frames):
 
 def test_sweep_runs_the_network_once_per_frame(params, frames, monkeypatch):
     calls = []
-    network = evaluate._network
+    localize = evaluate._localize
 
-    def counting(p, images):
-        calls.append(images.shape[0])
-        return network(p, images)
+    def counting(p, images, K, alphas, pnp_config, workers):
+        calls.append((images.shape[0], alphas.shape[0]))
+        return localize(p, images, K, alphas, pnp_config, workers)
 
-    monkeypatch.setattr(evaluate, "_network", counting)
+    monkeypatch.setattr(evaluate, "_localize", counting)
     alphas = [0.5, 0.8, 0.95]
     sweep = evaluate.sweep_alpha(
         params, frames, alphas, _config(), batch_size=BATCH, progress=False
     )
-    # One warm-up (compile) call plus one per batch: ceil(5 / 2) = 3 batches.
-    assert len(calls) == 1 + math.ceil(len(frames) / BATCH)
+    # One warm-up (compile) call plus one per batch, ceil(5 / 2) = 3 batches, each with the
+    # network once and every alpha's selection and PnP.
+    assert calls == [(BATCH, len(alphas))] * (1 + math.ceil(len(frames) / BATCH))
     assert sweep["alphas"] == alphas and len(sweep["results"]) == 3
     kept = np.array([[r["kept"] for r in result["frames"]] for result in sweep["results"]])
     assert np.all(np.diff(kept, axis=0) <= 0)  # a higher threshold keeps no more patches
-    monkeypatch.setattr(evaluate, "_network", network)
+    monkeypatch.setattr(evaluate, "_localize", localize)
     single = evaluate.evaluate_scene(
         params, frames, _config(), alpha=0.95, batch_size=BATCH, progress=False
     )

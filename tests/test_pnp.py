@@ -1,6 +1,7 @@
 """PnP + RANSAC: known poses recovered through jit and vmap; failures flagged, never raised."""
 
 import dataclasses
+import functools
 
 import cv2
 import jax
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 
 from sgl_jax import config as config_lib
+from sgl_jax import pnp
 from sgl_jax.config import PnPConfig
 from sgl_jax.pnp import solve_pnp_ransac, solve_pnp_ransac_host
 
@@ -84,6 +86,37 @@ def test_vmap_over_batch_of_four():
     for i, (_, _, R, t, _) in enumerate(problems):
         assert bool(result.success[i])
         _check_pose(result.R[i], result.t[i], R, t)
+
+
+def test_nested_vmap_is_one_batched_host_call_equal_to_the_per_problem_solver():
+    """jit(vmap(vmap(...))) over [2, 3] problems (one of them failing): one host call solves
+    them all (the call's wall time is the same for every problem), each result is the
+    per-problem host solver's, and the batched host driver does not depend on its threads."""
+    problems = [_problem(seed, n=60) for seed in range(20, 26)]
+    # float32 inputs, as the callback passes them to the host
+    world = np.stack([p[0] for p in problems]).reshape(2, 3, 60, 3).astype(np.float32)
+    observed = np.stack([p[1] for p in problems]).reshape(2, 3, 60, 2).astype(np.float32)
+    mask = np.ones((2, 3, 60), bool)
+    mask[1, 2, 3:] = False  # three points: a failure inside the batch
+    solve = functools.partial(pnp.solve_pnp_ransac_timed, workers=3)
+    result, solve_ms, call_ms = jax.jit(
+        jax.vmap(jax.vmap(solve, (0, 0, 0, None)), (0, 0, 0, None))
+    )(world, observed, mask, K)
+    assert result.R.shape == (2, 3, 3, 3) and result.inlier_mask.shape == (2, 3, 60)
+    assert np.all(np.asarray(call_ms) == np.asarray(call_ms)[0, 0])
+    assert np.all(np.asarray(solve_ms) >= 0) and np.all(np.asarray(solve_ms) <= call_ms)
+    for i in range(2):
+        for j in range(3):
+            alone = solve_pnp_ransac_host(world[i, j], observed[i, j], mask[i, j], np.float32(K))
+            np.testing.assert_array_equal(result.R[i, j], np.float32(alone.R))
+            np.testing.assert_array_equal(result.cam_to_world[i, j], np.float32(alone.cam_to_world))
+            np.testing.assert_array_equal(result.inlier_mask[i, j], alone.inlier_mask)
+            assert bool(result.success[i, j]) == bool(alone.success) == ((i, j) != (1, 2))
+    serial, _ = pnp.solve_batch_host(world, observed, mask, K, workers=1)
+    threaded, _ = pnp.solve_batch_host(world, observed, mask, K, workers=4)
+    for a, b in zip(serial, threaded, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert serial.R.dtype == np.float64 and serial.success.shape == (2, 3)
 
 
 @pytest.mark.parametrize("method", ["ap3p", "sqpnp", "epnp"])
