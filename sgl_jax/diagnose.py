@@ -152,7 +152,10 @@ def _network_and_errors(params: SGLParams, image: jax.Array, K: jax.Array, cam_t
     return coords[0], conf[0], errors
 
 
-_select_alphas = jax.jit(jax.vmap(keypoints.select_keypoints, in_axes=(None, 0)))
+@jax.jit
+def _select_alphas(conf: jax.Array, alphas: jax.Array) -> keypoints.Keypoints:
+    """``keypoints.select_alphas`` of one image's ``conf [h, w, 64]``: fields ``[A, ...]``."""
+    return jax.tree_util.tree_map(lambda x: x[:, 0], keypoints.select_alphas(conf[None], alphas))
 
 
 def kept_point_curve(

@@ -100,7 +100,7 @@ def _localize_impl(
     every alpha and PnP for every (alpha, image), the last in one host callback."""
     coords, conf = model.apply(params, images)
     points = coords.reshape(coords.shape[0], -1, 3)
-    kp = jax.vmap(keypoints.select_batch, in_axes=(None, 0))(conf, alphas)
+    kp = keypoints.select_alphas(conf, alphas)
     solve = functools.partial(pnp.solve_pnp_ransac_timed, config=pnp_config, workers=workers)
     per_alpha = jax.vmap(jax.vmap(solve), in_axes=(None, 0, 0, None))
     pose, solve_ms, call_ms = per_alpha(points, kp.pixels, kp.mask, K)

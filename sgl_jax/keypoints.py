@@ -1,7 +1,8 @@
 """Keypoint refinement and the dynamic threshold (paper Eqs. B_uv, Thresh and Fine_uv).
 
-Owns :class:`Keypoints`, :func:`select_keypoints` and :func:`select_batch` (the one batched
-selection: training, evaluation, localization and the tools call it): from the confidence map
+Owns :class:`Keypoints`, :func:`select_keypoints`, :func:`select_batch` (the one batched
+selection: training, evaluation, localization and the tools call it) and :func:`select_alphas`
+(the same at several alphas: evaluation's sweep, the diagnosis): from the confidence map
 ``[h, w, 64]``
 of one image, every patch gets its refined 2D position Fine_uv = Coarse_uv + B_uv (B_uv the
 argmax channel as an (x, y) offset inside the 8x8 patch, reported as that pixel's *centre*, see
@@ -57,7 +58,13 @@ def select_keypoints(conf: jax.Array, alpha: float | jax.Array) -> Keypoints:
 
 def select_batch(conf: jax.Array, alpha: float | jax.Array) -> Keypoints:
     """:func:`select_keypoints` of every image of ``conf [B, h, w, P*P]`` at one ``alpha``;
-    every field gets the leading axis B. ``jax.vmap(select_batch, in_axes=(None, 0))`` gives
-    ``[A, B, ...]`` for alphas ``[A]``."""
+    every field gets the leading axis B."""
     chex.assert_rank(conf, 4)
     return jax.vmap(select_keypoints, in_axes=(0, None))(conf, alpha)
+
+
+def select_alphas(conf: jax.Array, alphas: jax.Array) -> Keypoints:
+    """:func:`select_batch` of ``conf [B, h, w, P*P]`` at every alpha of ``alphas [A]`` (the
+    alpha sweep: one network output, every threshold); fields get leading axes ``[A, B]``."""
+    chex.assert_rank(alphas, 1)
+    return jax.vmap(select_batch, in_axes=(None, 0))(conf, alphas)

@@ -75,6 +75,6 @@ def test_select_batch_is_select_keypoints_per_image_and_vmaps_over_alphas():
         for got, want in zip(batch, one, strict=True):
             np.testing.assert_array_equal(got[i], want)
     alphas = jnp.array([0.0, 0.5, 1.0])
-    swept = jax.vmap(keypoints.select_batch, in_axes=(None, 0))(conf, alphas)
+    swept = keypoints.select_alphas(conf, alphas)
     assert swept.mask.shape == (3, 3, 8)
     np.testing.assert_array_equal(swept.mask[1], batch.mask)
