@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> dict:
     from sgl_jax.cli import train as train_cli
 
     workdir = Path(args.workdir or Path("runs") / "acc" / args.name)
-    if workdir.exists() and not (args.reuse or args.no_train):
+    if workdir.exists() and not (args.reuse or args.no_train or args.resume):
         raise SystemExit(f"{workdir} exists; pick another --name or pass --reuse")
     scene = train_cli.prepare_scene(args.scene, args.data_root, progress=False)
     overrides = list(args.overrides)
@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> dict:
         train_s, rates = None, {}
     else:
         started = time.perf_counter()
-        result = train_lib.train(config, scene, workdir, progress=False)
+        result = train_lib.train(config, scene, workdir, progress=False, resume=args.resume)
         train_s, rates = time.perf_counter() - started, result.steps_per_second
         params = result.state.params
     test = scene.split("test")
@@ -212,6 +212,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data-root", default=None)
     parser.add_argument("--workdir", default=None)
     parser.add_argument("--reuse", action="store_true", help="train into an existing workdir")
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the workdir's newest checkpoint (e.g. a finished stage 1 + stage 2 steps)",
+    )
     parser.add_argument("--set", dest="overrides", action="append", default=[])
     parser.add_argument(
         "--no-train", action="store_true", help="measure the finished run in --workdir"
