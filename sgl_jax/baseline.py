@@ -240,7 +240,8 @@ def _matches_to_all(
     if len(desc) < 1 or len(lifted) < 2:
         return empty
     k = min(_ALL_NEIGHBOURS, len(lifted))
-    found = [m for m in matcher.knnMatch(desc, k=k) if len(m) == k]
+    query = np.ascontiguousarray(desc, np.float32)  # FLANN's KD-tree is float32 only
+    found = [m for m in matcher.knnMatch(query, k=k) if len(m) == k]
     if not found:
         return empty
     query = np.array([m[0].queryIdx for m in found])
@@ -266,7 +267,7 @@ def make_matcher(sift_map: SiftMap) -> Any:
     """An OpenCV FLANN matcher trained on the map's lifted descriptors (``matching="all"``)."""
     lifted = np.all(np.isfinite(sift_map.points), axis=1)
     matcher = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 64})
-    matcher.add([np.ascontiguousarray(sift_map.descriptors[lifted])])
+    matcher.add([np.ascontiguousarray(sift_map.descriptors[lifted], np.float32)])
     matcher.train()
     return matcher
 

@@ -102,8 +102,12 @@ def test_map_keeps_every_nth_training_frame(scene):
         baseline.map_indices(10, 0)
 
 
-def test_baseline_localizes_the_tiny_scene(scene):
-    result = baseline.evaluate_baseline(scene, CONFIG, progress=False)
+@pytest.mark.parametrize("matching", ["retrieval", "all"])
+def test_baseline_localizes_the_tiny_scene(scene, matching):
+    """Both matchings (``"all"``: one FLANN search over every lifted map descriptor; SIFT
+    descriptors are uint8, FLANN's KD-tree needs float32)."""
+    config = override(CONFIG, [f"baseline.matching={matching}"])
+    result = baseline.evaluate_baseline(scene, config, progress=False)
     frames = result["frames"]
     errors = np.array([[f["translation_error_cm"], f["rotation_error_deg"]] for f in frames])
     ok = np.array([f["success"] for f in frames])
