@@ -14,9 +14,9 @@ with the ``bundle`` config section's settings. Two ways to match a test frame (`
 
 - ``"retrieval"``: the ``retrieval_k`` map frames most similar in appearance (normalised grey
   thumbnails, :func:`global_descriptor`), each matched pairwise and verified;
-- ``"all"``: one nearest-neighbour search over the lifted descriptors of every map frame
-  (Lowe's ratio against the nearest descriptor of a *different* world point; no pairwise
-  geometry, PnP's RANSAC is the only verification).
+- ``"all"`` (the default): one nearest-neighbour search over the lifted descriptors of every
+  map frame (Lowe's ratio against the nearest descriptor of a *different* world point; no
+  pairwise geometry, PnP's RANSAC is the only verification).
 
 Pixels follow :mod:`sgl_jax.geometry` (centres at +0.5; ``sift_features`` already shifts
 OpenCV's keypoints); a keypoint takes the depth of the pixel that contains it and is

@@ -226,7 +226,7 @@ class BaselineConfig:
 
     train_every: int = 5  # every Nth training frame goes into the SIFT map
     sift_scale: float = 1.0  # replaces bundle.sift_scale (0.75, a speed choice of the bundles)
-    matching: str = "retrieval"  # "retrieval": top-k frames by appearance; "all": every frame
+    matching: str = "all"  # "all": every map descriptor at once; "retrieval": top-k frames
     retrieval_k: int = 5  # map frames a test frame is matched to ("retrieval")
     thumbnail_width: int = 32  # global descriptor: grey thumbnail this wide, normalised
     sparse_radius_px: float = 2.0  # without depth: a keypoint takes an SfM point this close
