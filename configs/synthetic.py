@@ -31,8 +31,10 @@ def get_config(preset: str = "cpu") -> Config:
         train=TrainConfig(
             batch_size=4,
             # Steps are the lever (test median 19.4 cm at 3000, 12.5 cm at 5000 of a 6000-step
-            # run); 5000 is what keeps the fresh-clone main job inside 15 minutes on 2 cores.
-            stage1_steps=5000,
+            # run; over three seeds 7000 steps gave 7.6 / 7.6 / 10.7 cm against 5000's 7.38 /
+            # 8.05 / 12.16, docs/ACCURACY.md session 7); 7000 still keeps the fresh-clone main
+            # job inside 15 minutes on 2 cores.
+            stage1_steps=7000,
             stage2_steps=30,
             learning_rate=1e-3,
             warmup_steps=50,
