@@ -224,35 +224,22 @@ def solve_pnp_ransac_timed(
     n = points3d.shape[0]
     chex.assert_shape([points3d, points2d, mask], [(n, 3), (n, 2), (n,)])
 
+    # The traced result's dtypes, one per PnPResult field, and its per-problem shapes.
+    dtypes = PnPResult(np.float32, np.float32, np.float32, np.bool_, np.int32, np.bool_)
+    field_shapes = PnPResult((3, 3), (3,), (4, 4), (n,), (), ())
+
     def host(p3, p2, m, k):
         start = time.perf_counter()
         result, solve_ms = solve_batch_host(p3, p2, m, k, config, workers)
         call_ms = np.full(solve_ms.shape, 1000.0 * (time.perf_counter() - start), np.float32)
-        as_f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
-        return (
-            PnPResult(
-                R=as_f32(result.R),
-                t=as_f32(result.t),
-                cam_to_world=as_f32(result.cam_to_world),
-                inlier_mask=np.asarray(result.inlier_mask, bool),
-                num_inliers=np.asarray(result.num_inliers, np.int32),
-                success=np.asarray(result.success, bool),
-            ),
-            as_f32(solve_ms),
-            call_ms,
-        )
+        cast = PnPResult(*(np.asarray(f, d) for f, d in zip(result, dtypes, strict=True)))
+        return cast, np.asarray(solve_ms, np.float32), call_ms
 
+    timing = jax.ShapeDtypeStruct((), jnp.float32)
     shapes = (
-        PnPResult(
-            R=jax.ShapeDtypeStruct((3, 3), jnp.float32),
-            t=jax.ShapeDtypeStruct((3,), jnp.float32),
-            cam_to_world=jax.ShapeDtypeStruct((4, 4), jnp.float32),
-            inlier_mask=jax.ShapeDtypeStruct((n,), jnp.bool_),
-            num_inliers=jax.ShapeDtypeStruct((), jnp.int32),
-            success=jax.ShapeDtypeStruct((), jnp.bool_),
-        ),
-        jax.ShapeDtypeStruct((), jnp.float32),
-        jax.ShapeDtypeStruct((), jnp.float32),
+        PnPResult(*(jax.ShapeDtypeStruct(s, d) for s, d in zip(field_shapes, dtypes, strict=True))),
+        timing,
+        timing,
     )
     # broadcast_all: under vmap the host gets the whole batch at once (every argument with
     # the full batch shape) and solves it on its thread pool.
