@@ -147,12 +147,27 @@ class DataConfig:
     aug_brightness: float = 0.1
     aug_contrast: float = 0.1
     aug_saturation: float = 0.1
+    # Training crops (ACE's many-views-per-step diversity): > 0 makes each augmented training
+    # example a random crop of this size (px, whole patches) of the frame as scaled to
+    # image_width x image_height, so that batch_size counts crops; 0 trains on whole frames.
+    crop_width: int = 0
+    crop_height: int = 0
     prefetch: int = 2
     skip_bad_frames: bool = False
     cambridge_short_side: int = 480  # Cambridge images are rescaled to this short side (px)
     augment: bool = True  # training batches get random scale/rotation/colour jitter
     loader_threads: int = 2  # frames decoded in parallel by the prefetch thread
     frame_cache_mb: int = 4096  # decoded training frames kept in memory (pipeline.CachedFrames)
+
+    def __post_init__(self) -> None:
+        crop = (self.crop_width, self.crop_height)
+        if min(crop) < 0 or (0 in crop and crop != (0, 0)):
+            raise ValueError(f"crop_width/crop_height must both be 0 or both > 0, got {crop}")
+        if self.crop_width > self.image_width or self.crop_height > self.image_height:
+            raise ValueError(
+                f"crop {crop[0]}x{crop[1]} is larger than the image "
+                f"{self.image_width}x{self.image_height}"
+            )
 
 
 @dataclasses.dataclass(frozen=True)

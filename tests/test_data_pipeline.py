@@ -150,3 +150,60 @@ def test_drop_bad_frames_leaves_out_exactly_the_unloadable_ones(frames, caplog):
     logged = caplog.text
     assert all(frames.names[i] in logged for i in bad)
     assert f"left out 2 bad frame(s) of {len(frames)}" in logged
+
+
+def _bilinear(image: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """image [H, W, C] sampled at index coordinates (xs, ys), all inside the image."""
+    x0, y0 = np.floor(xs).astype(int), np.floor(ys).astype(int)
+    x1, y1 = np.minimum(x0 + 1, image.shape[1] - 1), np.minimum(y0 + 1, image.shape[0] - 1)
+    fx, fy = (xs - x0)[..., None], (ys - y0)[..., None]
+    top = image[y0, x0] * (1 - fx) + image[y0, x1] * fx
+    bottom = image[y1, x0] * (1 - fx) + image[y1, x1] * fx
+    return top * (1 - fy) + bottom * fy
+
+
+def test_training_crops_are_random_windows_of_the_frame(frames):
+    config = dataclasses.replace(
+        CONFIG,
+        crop_width=16,
+        crop_height=16,
+        aug_scale_min=1.0,
+        aug_scale_max=1.0,
+        aug_rotation_deg=0.0,
+        aug_brightness=0.0,
+        aug_contrast=0.0,
+        aug_saturation=0.0,
+    )
+    batch = make_batch(frames, config, batch_size=6, seed=0, step=0)
+    assert batch["image"].shape == (6, 16, 16, 3) and batch["valid"].shape == (6, 2, 2, 64)
+    offsets = []
+    for slot, index in enumerate(batch["index"]):
+        frame = frames[int(index)]
+        # crop pixel + offset = frame pixel (same focal, same pose: a pure window)
+        offset = frame.K[:2, 2] - batch["K"][slot][:2, 2]
+        assert 0.0 <= offset[0] <= 16.0 and 0.0 <= offset[1] <= 8.0
+        np.testing.assert_allclose(batch["K"][slot][[0, 1], [0, 1]], frame.K[[0, 1], [0, 1]])
+        ys, xs = np.mgrid[0:16, 0:16].astype(np.float64)
+        expected = _bilinear(frame.image.astype(np.float64), xs + offset[0], ys + offset[1])
+        np.testing.assert_allclose(batch["image"][slot], expected, atol=1.01)
+        # every target seen from the whole frame lands on its crop pixel's centre + offset
+        points = batch["coords"][slot][batch["valid"][slot]]
+        world_to_camera = np.linalg.inv(frame.cam_to_world)
+        camera = points @ world_to_camera[:3, :3].T + world_to_camera[:3, 3]
+        pixels = camera @ frame.K.T
+        pixels = pixels[:, :2] / pixels[:, 2:]
+        cells = np.argwhere(batch["valid"][slot])  # (row, col, channel)
+        centres = np.stack(
+            [cells[:, 1] * 8 + cells[:, 2] % 8 + 0.5, cells[:, 0] * 8 + cells[:, 2] // 8 + 0.5], 1
+        )
+        np.testing.assert_allclose(pixels, centres + offset, atol=1e-3)
+        offsets.append(offset)
+    assert len({tuple(np.round(o, 3)) for o in offsets}) == len(offsets)
+    whole = make_batch(frames, config, batch_size=2, seed=0, step=0, augment=False)
+    assert whole["image"].shape == (2, 24, 32, 3)
+
+
+@pytest.mark.parametrize("crop", [(8, 0), (-8, 8), (40, 16)])
+def test_bad_crop_sizes_are_refused(crop):
+    with pytest.raises(ValueError, match="crop"):
+        dataclasses.replace(CONFIG, crop_width=crop[0], crop_height=crop[1])

@@ -65,6 +65,17 @@ def output_size(config: DataConfig, patch_size: int = 8) -> tuple[int, int]:
     return width, height
 
 
+def crop_size(config: DataConfig, patch_size: int = 8) -> tuple[int, int] | None:
+    """(W, H) of the training crops in whole patches, or None when training uses whole frames."""
+    if config.crop_width == 0:
+        return None
+    width = config.crop_width // patch_size * patch_size
+    height = config.crop_height // patch_size * patch_size
+    if width == 0 or height == 0:
+        raise ValueError(f"crop size {config.crop_width}x{config.crop_height} < one patch")
+    return width, height
+
+
 def sample_warp(
     rng: np.random.Generator | None,
     K: np.ndarray,
@@ -72,16 +83,19 @@ def sample_warp(
     in_size: tuple[int, int],
     out_size: tuple[int, int],
     config: DataConfig,
+    fill_size: tuple[int, int] | None = None,
 ) -> Warp:
     """The camera change for one frame; ``rng=None`` gives the plain resize + centre crop.
 
-    The base scale fills the output with the source (aspect kept); augmentation multiplies it
+    The base scale fills ``fill_size`` (default ``out_size``; a training crop passes the
+    whole frame's size) with the source (aspect kept); augmentation multiplies it
     by a log-uniform factor in [aug_scale_min, aug_scale_max], rolls the camera by up to
     +-aug_rotation_deg, pans and tilts it by up to +-aug_tilt_deg each (0: no draw, so the
     random stream of roll-only configs is unchanged) and shifts the crop uniformly within
     the overhang.
     """
-    base = max(out_size[0] / in_size[0], out_size[1] / in_size[1])
+    fill = out_size if fill_size is None else fill_size
+    base = max(fill[0] / in_size[0], fill[1] / in_size[1])
     scale, theta, shift = base, 0.0, np.zeros(2)
     pan = tilt = 0.0
     if rng is not None:
@@ -203,9 +217,19 @@ def augment_frame(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(image [H', W', 3] uint8, depth [H', W'] float32, K' [3, 3], cam_to_world' [4, 4]).
 
-    ``rng=None``: no augmentation (only the resize/crop to ``out_size``).
+    ``rng=None``: no augmentation (only the resize/crop to ``out_size``); otherwise, with
+    ``config.crop_width`` set, a random crop of that size of the frame scaled to ``out_size``.
     """
-    warp = sample_warp(rng, K, cam_to_world, (image.shape[1], image.shape[0]), out_size, config)
+    crop = crop_size(config) if rng is not None else None
+    warp = sample_warp(
+        rng,
+        K,
+        cam_to_world,
+        (image.shape[1], image.shape[0]),
+        out_size if crop is None else crop,
+        config,
+        fill_size=out_size,
+    )
     if rng is not None:
         image = jitter_colors(image, rng, config)
     return warp_image(image, warp), warp_depth(depth, warp), warp.K, warp.cam_to_world

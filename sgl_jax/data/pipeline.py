@@ -113,7 +113,8 @@ def frame_example(
 ) -> dict[str, np.ndarray]:
     """One example (the batch keys without the batch axis, no index) of a frame.
 
-    ``rng=None``: no augmentation, only the resize/crop to the configured size.
+    ``rng=None``: no augmentation, only the resize/crop to the configured size; with an rng
+    and ``config.crop_width`` set, the example is a random training crop of that size.
     """
     size = (frame.image.shape[1], frame.image.shape[0])
     depth = frame.depth if frame.depth is not None else np.zeros(size[::-1], np.float32)
@@ -125,7 +126,7 @@ def frame_example(
         # SfM observations are moved with the camera change and splatted afterwards: a nearest
         # warp of their splatted depth map would drop most of them whenever it shrinks.
         pixels = warp_pixels(frame.sparse_pixels, frame.K, frame.cam_to_world, K, pose)
-        depth = sparse_depth(pixels, frame.sparse_points, pose, out_size)
+        depth = sparse_depth(pixels, frame.sparse_points, pose, image.shape[1::-1])
     coords, valid = patch_targets(depth, K, pose, patch_size)
     return dict(
         image=image,
