@@ -160,14 +160,9 @@ class DataConfig:
     frame_cache_mb: int = 4096  # decoded training frames kept in memory (pipeline.CachedFrames)
 
     def __post_init__(self) -> None:
-        crop = (self.crop_width, self.crop_height)
-        if min(crop) < 0 or (0 in crop and crop != (0, 0)):
-            raise ValueError(f"crop_width/crop_height must both be 0 or both > 0, got {crop}")
-        if self.crop_width > self.image_width or self.crop_height > self.image_height:
-            raise ValueError(
-                f"crop {crop[0]}x{crop[1]} is larger than the image "
-                f"{self.image_width}x{self.image_height}"
-            )
+        # (pairs are checked where used, augment.crop_size: overrides set one field at a time)
+        if min(self.crop_width, self.crop_height) < 0:
+            raise ValueError(f"crop size must be >= 0, got {self.crop_width}x{self.crop_height}")
 
 
 @dataclasses.dataclass(frozen=True)

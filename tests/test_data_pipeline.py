@@ -203,7 +203,10 @@ def test_training_crops_are_random_windows_of_the_frame(frames):
     assert whole["image"].shape == (2, 24, 32, 3)
 
 
-@pytest.mark.parametrize("crop", [(8, 0), (-8, 8), (40, 16)])
-def test_bad_crop_sizes_are_refused(crop):
+@pytest.mark.parametrize("crop", [(8, 0), (40, 16), (4, 4)])
+def test_bad_crop_sizes_are_refused(frames, crop):
+    config = dataclasses.replace(CONFIG, crop_width=crop[0], crop_height=crop[1])
     with pytest.raises(ValueError, match="crop"):
-        dataclasses.replace(CONFIG, crop_width=crop[0], crop_height=crop[1])
+        make_batch(frames, config, batch_size=1, seed=0, step=0)
+    with pytest.raises(ValueError, match="crop"):
+        dataclasses.replace(CONFIG, crop_width=-8, crop_height=8)

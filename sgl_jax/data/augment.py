@@ -67,8 +67,14 @@ def output_size(config: DataConfig, patch_size: int = 8) -> tuple[int, int]:
 
 def crop_size(config: DataConfig, patch_size: int = 8) -> tuple[int, int] | None:
     """(W, H) of the training crops in whole patches, or None when training uses whole frames."""
-    if config.crop_width == 0:
+    crop = (config.crop_width, config.crop_height)
+    if crop == (0, 0):
         return None
+    if 0 in crop or crop[0] > config.image_width or crop[1] > config.image_height:
+        raise ValueError(
+            f"crop {crop[0]}x{crop[1]} must be both 0 (off) or both > 0 and within the image "
+            f"{config.image_width}x{config.image_height}"
+        )
     width = config.crop_width // patch_size * patch_size
     height = config.crop_height // patch_size * patch_size
     if width == 0 or height == 0:
