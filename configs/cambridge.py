@@ -35,6 +35,8 @@ def get_config(preset: str = "paper") -> Config:
             data=dataclasses.replace(
                 config.data, image_height=240, image_width=426, cambridge_short_side=240
             ),
-            train=TrainConfig(batch_size=2, stage1_steps=2000, stage2_steps=200),
+            train=TrainConfig(
+                batch_size=2, stage2_batch_size=2, stage1_steps=2000, stage2_steps=200
+            ),
         )
     raise KeyError(f"unknown preset {preset!r}; use 'paper' or 'cpu'")

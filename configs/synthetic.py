@@ -27,9 +27,14 @@ def get_config(preset: str = "cpu") -> Config:
             aug_brightness=0.3,
             aug_contrast=0.3,
             aug_saturation=0.2,
+            # 16 random 80x64 windows of 16 frames a step instead of 4 whole frames, the same
+            # pixels: test median 7.6-8.0 -> 5.1 / 4.4 cm (seeds 0 / 1), test-frame keypoint
+            # error 3.4 -> 2.1 px (docs/ACCURACY.md, session 8).
+            crop_width=80,
+            crop_height=64,
         ),
         train=TrainConfig(
-            batch_size=4,
+            batch_size=16,
             # Steps are the lever (test median 19.4 cm at 3000, 12.5 cm at 5000 of a 6000-step
             # run; over three seeds 7000 steps gave 7.6 / 7.6 / 10.7 cm against 5000's 7.38 /
             # 8.05 / 12.16, docs/ACCURACY.md session 7); 7000 still keeps the fresh-clone main

@@ -176,6 +176,9 @@ class TrainConfig:
     stage2_learning_rate: float = 1e-5
     warmup_steps: int = 500
     bundle_size: int = 4  # k co-visible images per training image
+    # Bundles a stage-2 step (each of 1 + bundle_size whole frames); its own number because
+    # batch_size counts stage-1 crops when data.crop_width is set.
+    stage2_batch_size: int = 4
     checkpoint_every: int = 1000
     keep_checkpoints: int = 3
     log_every: int = 50

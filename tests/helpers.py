@@ -58,6 +58,7 @@ def tiny_config(**train_fields) -> Config:
     bundles of 2; ``train_fields`` replace :class:`TrainConfig` fields."""
     fields = dict(
         batch_size=2,
+        stage2_batch_size=2,
         stage1_steps=8,
         stage2_steps=4,
         learning_rate=2e-3,

@@ -28,6 +28,7 @@ SCRIPTS = {
 TINY_SETS = [
     *helpers.TINY_SETS,
     "train.batch_size=2",
+    "train.stage2_batch_size=2",
     "train.warmup_steps=0",
     "train.log_every=1",
     "eval.batch_size=2",

@@ -20,6 +20,7 @@ TINY_KEYS = (
     "bundle.max_tracks",
     "bundle.min_matches",
     "train.batch_size",
+    "train.stage2_batch_size",
     "train.bundle_size",
     "train.warmup_steps",
 )

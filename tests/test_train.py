@@ -268,6 +268,7 @@ def test_bin_train_runs_both_stages_then_evaluates(tiny, tmp_path, capsys):
         "bundle.max_tracks=64",
         "bundle.min_matches=8",
         "train.batch_size=2",
+        "train.stage2_batch_size=2",
         "train.bundle_size=2",
         "train.stage1_steps=10",  # a 10:1 stage ratio, so that both stages run
         "train.stage2_steps=1",
