@@ -92,7 +92,8 @@ def shard_batch(batch: Mapping[str, np.ndarray], mesh: Mesh) -> dict[str, jax.Ar
         if value.ndim == 0 or value.shape[0] % n_devices:
             raise ValueError(
                 f"batch[{name!r}] has shape {value.shape}: its leading (batch) axis must be a "
-                f"multiple of the {n_devices} devices of the mesh (set train.batch_size, or train.stage2_batch_size in stage 2)"
+                f"multiple of the {n_devices} devices of the mesh (set train.batch_size, or "
+                "train.stage2_batch_size in stage 2)"
             )
         if n_processes == 1:
             out[name] = jax.device_put(value, sharding)

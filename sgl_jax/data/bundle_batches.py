@@ -56,7 +56,9 @@ class BundleBatches:
 
     def __call__(self, step: int) -> dict[str, np.ndarray]:
         train = self.config.train
-        anchors = pipeline.batch_indices(len(self.frames), train.stage2_batch_size, train.seed, step)
+        anchors = pipeline.batch_indices(
+            len(self.frames), train.stage2_batch_size, train.seed, step
+        )
         out = bundles.bundle_batch(
             anchors,
             self.table,
