@@ -35,11 +35,11 @@ def get_config(preset: str = "cpu") -> Config:
         ),
         train=TrainConfig(
             batch_size=16,
-            # Steps are the lever (test median 19.4 cm at 3000, 12.5 cm at 5000 of a 6000-step
-            # run; over three seeds 7000 steps gave 7.6 / 7.6 / 10.7 cm against 5000's 7.38 /
-            # 8.05 / 12.16, docs/ACCURACY.md session 7); 7000 still keeps the fresh-clone main
+            # Steps are a lever (on whole frames 7000 steps gave 7.6 / 7.6 / 10.7 cm against
+            # 5000's 7.38 / 8.05 / 12.16, docs/ACCURACY.md session 7); a crop step costs 1.3x a
+            # whole-frame one (8.3 against 10.6 steps/s), so 6000 keeps the fresh-clone main
             # job inside 15 minutes on 2 cores.
-            stage1_steps=7000,
+            stage1_steps=6000,
             stage2_steps=30,
             learning_rate=1e-3,
             warmup_steps=50,
