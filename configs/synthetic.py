@@ -28,8 +28,9 @@ def get_config(preset: str = "cpu") -> Config:
             aug_contrast=0.3,
             aug_saturation=0.2,
             # 16 random 80x64 windows of 16 frames a step instead of 4 whole frames, the same
-            # pixels: test median 7.6-8.0 -> 5.1 / 4.4 cm (seeds 0 / 1), test-frame keypoint
-            # error 3.4 -> 2.1 px (docs/ACCURACY.md, session 8).
+            # pixels: the main job's median over three seeds 7.99 -> 6.2 cm (7000 whole-frame
+            # steps against 6000 crop steps), test-frame keypoint error 3.2-4.0 -> 2.5 px
+            # (docs/ACCURACY.md, session 8).
             crop_width=80,
             crop_height=64,
         ),
@@ -37,7 +38,7 @@ def get_config(preset: str = "cpu") -> Config:
             batch_size=16,
             # Steps are a lever (on whole frames 7000 steps gave 7.6 / 7.6 / 10.7 cm against
             # 5000's 7.38 / 8.05 / 12.16, docs/ACCURACY.md session 7); a crop step costs 1.3x a
-            # whole-frame one (8.3 against 10.6 steps/s), so 6000 keeps the fresh-clone main
+            # whole-frame one (8.4 against 10.6 steps/s), so 6000 keeps the fresh-clone main
             # job inside 15 minutes on 2 cores.
             stage1_steps=6000,
             stage2_steps=30,

@@ -208,5 +208,8 @@ def test_bad_crop_sizes_are_refused(frames, crop):
     config = dataclasses.replace(CONFIG, crop_width=crop[0], crop_height=crop[1])
     with pytest.raises(ValueError, match="crop"):
         make_batch(frames, config, batch_size=1, seed=0, step=0)
+
+
+def test_negative_crop_sizes_are_refused_at_once():
     with pytest.raises(ValueError, match="crop"):
         dataclasses.replace(CONFIG, crop_width=-8, crop_height=8)

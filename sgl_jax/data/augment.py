@@ -56,13 +56,17 @@ def _axis_rotation(axis: int, angle: float) -> np.ndarray:
     return R
 
 
+def _whole_patches(size: tuple[int, int], patch_size: int, what: str) -> tuple[int, int]:
+    """``size`` (W, H) cut down to whole patches; ValueError when less than one patch."""
+    width, height = (side // patch_size * patch_size for side in size)
+    if width == 0 or height == 0:
+        raise ValueError(f"{what} {size[0]}x{size[1]} < one patch")
+    return width, height
+
+
 def output_size(config: DataConfig, patch_size: int = 8) -> tuple[int, int]:
     """(W, H) of training images: the configured size cropped to whole patches."""
-    width = config.image_width // patch_size * patch_size
-    height = config.image_height // patch_size * patch_size
-    if width == 0 or height == 0:
-        raise ValueError(f"image size {config.image_width}x{config.image_height} < one patch")
-    return width, height
+    return _whole_patches((config.image_width, config.image_height), patch_size, "image size")
 
 
 def crop_size(config: DataConfig, patch_size: int = 8) -> tuple[int, int] | None:
@@ -75,11 +79,7 @@ def crop_size(config: DataConfig, patch_size: int = 8) -> tuple[int, int] | None
             f"crop {crop[0]}x{crop[1]} must be both 0 (off) or both > 0 and within the image "
             f"{config.image_width}x{config.image_height}"
         )
-    width = config.crop_width // patch_size * patch_size
-    height = config.crop_height // patch_size * patch_size
-    if width == 0 or height == 0:
-        raise ValueError(f"crop size {config.crop_width}x{config.crop_height} < one patch")
-    return width, height
+    return _whole_patches(crop, patch_size, "crop size")
 
 
 def sample_warp(
