@@ -1,5 +1,7 @@
 """Patch targets (channel order, jit/vmap) and augmentation (exact reprojection, warps)."""
 
+import dataclasses
+
 import cv2
 import jax
 import jax.numpy as jnp
@@ -152,6 +154,38 @@ def test_image_warp_matches_inverse_mapping_with_remap(tilt_deg):
     inside = (map_x > 1) & (map_x < 62) & (map_y > 1) & (map_y < 46)
     assert inside.mean() > 0.5
     assert np.abs(warped - expected)[inside].max() <= 2.0
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        DataConfig(image_width=64, image_height=48, crop_width=24, crop_height=16),
+        DataConfig(image_width=32, image_height=24, crop_width=16, crop_height=16),  # blurred
+        DataConfig(aug_scale_min=0.7, aug_scale_max=1.4, aug_rotation_deg=30.0, aug_tilt_deg=15.0),
+    ],
+    ids=["crop", "shrunk-crop", "scale-roll-tilt"],
+)
+@pytest.mark.parametrize("seed", range(3))
+def test_windowed_augmentation_equals_the_whole_frames(config, seed):
+    """augment_frame jitters, blurs and warps only the source window its output reads; the
+    result equals jittering and warping the whole frame (the pipeline before the window)."""
+    rng = np.random.default_rng(seed)
+    image = cv2.GaussianBlur(rng.integers(0, 256, (48, 64, 3), dtype=np.uint8), (0, 0), 1.5)
+    depth, K, pose = _scene(seed, size=(64, 48))
+    config = dataclasses.replace(config, aug_brightness=0.3, aug_contrast=0.3)
+    out_size = augment.output_size(config)
+    fast = augment_frame(image, depth, K, pose, out_size, config, np.random.default_rng(seed))
+    draw = np.random.default_rng(seed)
+    crop = augment.crop_size(config) or out_size
+    warp = sample_warp(draw, K, pose, (64, 48), crop, config, fill_size=out_size)
+    jittered = jitter_colors(image, draw, config)
+    window = augment.source_window(warp, (64, 48))
+    if out_size == (64, 48) and config.crop_width:  # a crop of the unscaled frame
+        assert (window[2] - window[0]) * (window[3] - window[1]) < 0.5 * 64 * 48
+    assert np.abs(fast[0].astype(int) - warp_image(jittered, warp)).max() <= 1
+    np.testing.assert_array_equal(fast[1], augment.warp_depth(depth, warp))
+    np.testing.assert_allclose(fast[2], warp.K)
+    np.testing.assert_allclose(fast[3], warp.cam_to_world)
 
 
 def test_no_augmentation_is_identity_at_native_size():

@@ -38,7 +38,9 @@ class Warp:
     @property
     def is_affine(self) -> bool:
         """True when the camera only rolls about its optical axis (z unchanged)."""
-        return bool(np.allclose(self.homography[2], [0.0, 0.0, 1.0], atol=1e-12))
+        # Python floats: np.allclose costs more than the 80x64 warp it chooses (per crop).
+        last = self.homography[2].tolist()
+        return abs(last[0]) <= 1e-12 and abs(last[1]) <= 1e-12 and abs(last[2] - 1.0) <= 1e-12
 
     @property
     def affine(self) -> np.ndarray:
@@ -120,11 +122,12 @@ def sample_warp(
     # p' = K' R K^-1 p; K' = diag(s fx, s fy) plus the principal point that puts the source
     # image centre at the output centre + shift.
     focal = np.diag([scale * fx, scale * fy, 1.0])
-    centre_ray = rotation @ np.linalg.inv(K) @ [in_size[0] / 2.0, in_size[1] / 2.0, 1.0]
+    K_inv = np.linalg.inv(K)
+    centre_ray = rotation @ K_inv @ [in_size[0] / 2.0, in_size[1] / 2.0, 1.0]
     landed = (focal @ centre_ray)[:2] / centre_ray[2]
     new_centre = np.asarray(out_size, float) / 2.0 + shift - landed
     new_K = intrinsics(scale * fx, scale * fy, new_centre[0], new_centre[1])
-    homography = new_K @ rotation @ np.linalg.inv(K)
+    homography = new_K @ rotation @ K_inv
     homography /= homography[2, 2]
     new_pose = cam_to_world.copy()
     new_pose[:3, :3] = cam_to_world[:3, :3] @ rotation.T
@@ -138,13 +141,14 @@ def sample_warp(
     )
 
 
+def _translation(dx: float, dy: float) -> np.ndarray:
+    return np.array([[1.0, 0.0, dx], [0.0, 1.0, dy], [0.0, 0.0, 1.0]])
+
+
 def _index_homography(homography: np.ndarray) -> np.ndarray:
     """The homography in OpenCV's convention, where pixel (i, j) has its centre at (i, j)."""
-    to_centres = np.array(
-        [[1.0, 0.0, PIXEL_CENTER_OFFSET], [0.0, 1.0, PIXEL_CENTER_OFFSET], [0, 0, 1]]
-    )
-    from_centres = np.linalg.inv(to_centres)
-    return from_centres @ homography @ to_centres
+    offset = PIXEL_CENTER_OFFSET
+    return _translation(-offset, -offset) @ homography @ _translation(offset, offset)
 
 
 def _warp(array: np.ndarray, warp: Warp, flags: int) -> np.ndarray:
@@ -160,11 +164,37 @@ def _warp(array: np.ndarray, warp: Warp, flags: int) -> np.ndarray:
 
 def warp_image(image: np.ndarray, warp: Warp) -> np.ndarray:
     """[H, W, 3] uint8 -> [H', W', 3] uint8 (bilinear; blurred first when shrinking)."""
-    if warp.scale < 1.0:
-        # Gaussian prefilter so that shrinking does not alias (sigma of the lost bandwidth)
-        sigma = 0.5 * np.sqrt(1.0 / warp.scale**2 - 1.0)
+    sigma = _prefilter_sigma(warp)
+    if sigma > 0:
         image = cv2.GaussianBlur(image, (0, 0), sigmaX=sigma)
     return _warp(image, warp, cv2.INTER_LINEAR)
+
+
+def _prefilter_sigma(warp: Warp) -> float:
+    """Sigma (source pixels) of the Gaussian that keeps a shrinking warp from aliasing (the
+    lost bandwidth); 0 when the warp does not shrink."""
+    return 0.5 * float(np.sqrt(1.0 / warp.scale**2 - 1.0)) if warp.scale < 1.0 else 0.0
+
+
+def source_window(warp: Warp, in_size: tuple[int, int]) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1): the source pixels that :func:`warp_image` and :func:`warp_depth`
+    read for ``warp``'s output, its prefilter's support included, clipped to ``in_size``.
+
+    The output rectangle's corners mapped back through the homography bound what it sees (a
+    homography maps the rectangle to a quadrilateral with those corners); bilinear sampling
+    reads one pixel beyond, the Gaussian prefilter its radius beyond that (OpenCV's kernel
+    for uint8 images spans +-3 sigma).
+    """
+    width, height = warp.size
+    corners = np.array([[0, 0, 1], [width, 0, 1], [0, height, 1], [width, height, 1]], float)
+    source = corners @ np.linalg.inv(warp.homography).T
+    if np.any(source[:, 2] <= 0):  # the output sees beyond the source's horizon
+        return 0, 0, in_size[0], in_size[1]
+    source = source[:, :2] / source[:, 2:]
+    margin = 2 + int(np.ceil(3 * _prefilter_sigma(warp))) + 1
+    x0, y0 = np.floor(source.min(axis=0)).astype(int) - margin
+    x1, y1 = np.ceil(source.max(axis=0)).astype(int) + margin
+    return max(x0, 0), max(y0, 0), min(max(x1, 0), in_size[0]), min(max(y1, 0), in_size[1])
 
 
 def warp_depth(depth: np.ndarray, warp: Warp) -> np.ndarray:
@@ -198,15 +228,33 @@ def warp_pixels(
     return (moved / depth[:, None]).astype(np.float32)
 
 
-def jitter_colors(image: np.ndarray, rng: np.random.Generator, config: DataConfig) -> np.ndarray:
-    """Brightness, contrast and saturation jitter of [H, W, 3] uint8 (factors 1 +- aug_*)."""
+_LUMA = (0.299, 0.587, 0.114)  # BT.601, the weights of OpenCV's RGB2GRAY
+
+
+def mean_luma(image: np.ndarray) -> float:
+    """Mean BT.601 luma of [H, W, 3] RGB: the contrast jitter's pivot."""
+    return float(np.dot(cv2.mean(image)[:3], _LUMA))
+
+
+def jitter_colors(
+    image: np.ndarray,
+    rng: np.random.Generator,
+    config: DataConfig,
+    pivot_luma: float | None = None,
+) -> np.ndarray:
+    """Brightness, contrast and saturation jitter of [H, W, 3] uint8 (factors 1 +- aug_*).
+
+    Contrast scales about the mean luma, ``pivot_luma`` (default: this image's own, see
+    :func:`mean_luma`); a window of a frame passes the whole frame's to be jittered as the
+    frame would be.
+    """
     brightness, contrast, saturation = (
         rng.uniform(1.0 - a, 1.0 + a)
         for a in (config.aug_brightness, config.aug_contrast, config.aug_saturation)
     )
+    pivot = np.float32(brightness * (mean_luma(image) if pivot_luma is None else pivot_luma))
     pixels = image.astype(np.float32) * np.float32(brightness)
-    grey = cv2.cvtColor(pixels, cv2.COLOR_RGB2GRAY)  # BT.601 luma
-    pixels = (pixels - grey.mean()) * np.float32(contrast) + grey.mean()
+    pixels = (pixels - pivot) * np.float32(contrast) + pivot
     grey = cv2.cvtColor(pixels, cv2.COLOR_RGB2GRAY)[..., None]
     pixels = (pixels - grey) * np.float32(saturation) + grey
     return np.clip(np.round(pixels), 0, 255).astype(np.uint8)
@@ -227,15 +275,18 @@ def augment_frame(
     ``config.crop_width`` set, a random crop of that size of the frame scaled to ``out_size``.
     """
     crop = crop_size(config) if rng is not None else None
+    in_size = (image.shape[1], image.shape[0])
     warp = sample_warp(
-        rng,
-        K,
-        cam_to_world,
-        (image.shape[1], image.shape[0]),
-        out_size if crop is None else crop,
-        config,
-        fill_size=out_size,
+        rng, K, cam_to_world, in_size, out_size if crop is None else crop, config, out_size
     )
+    # Only the source window the output reads is jittered, blurred and warped (a training
+    # crop reads a fraction of its frame); the result equals the whole frame's.
+    x0, y0, x1, y1 = source_window(warp, in_size)
+    window = dataclasses.replace(warp, homography=warp.homography @ _translation(x0, y0))
     if rng is not None:
-        image = jitter_colors(image, rng, config)
-    return warp_image(image, warp), warp_depth(depth, warp), warp.K, warp.cam_to_world
+        pivot = mean_luma(image)
+        image = jitter_colors(image[y0:y1, x0:x1], rng, config, pivot_luma=pivot)
+    else:
+        image = image[y0:y1, x0:x1]
+    out_image, out_depth = warp_image(image, window), warp_depth(depth[y0:y1, x0:x1], window)
+    return out_image, out_depth, warp.K, warp.cam_to_world
