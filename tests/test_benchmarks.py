@@ -134,6 +134,30 @@ def test_conv_layer_benchmark_smoke_run(tmp_path):
         assert ("torch_ms" in row) == (torch is not None)
 
 
+def test_crop_shape_benchmark_smoke_run(tmp_path):
+    from benchmarks import crop_shapes
+
+    out = tmp_path / "crops.json"
+    assert (
+        crop_shapes.main(["--smoke", "--shapes", "2x16x24", "--repeats", "2", "--json", str(out)])
+        == 0
+    )
+    report = json.loads(out.read_text())
+    reference, crop = report["rows"]
+    assert reference["shape"] == "4x24x32" and crop["shape"] == "2x16x24"
+    assert reference["pixel_throughput_vs_whole_frames"] == 1.0
+    assert crop["pixels_per_step"] == 2 * 16 * 24 and crop["ms_median"] > 0
+    expected = (crop["pixels_per_step"] / crop["ms_median"]) / (
+        4 * 24 * 32 / reference["ms_median"]
+    )
+    assert crop["pixel_throughput_vs_whole_frames"] == pytest.approx(expected)
+    assert report["meta"]["cpu"]["model"]
+    with pytest.raises(ValueError, match="multiples of 8"):
+        crop_shapes.parse_shape("16x50x64")
+    with pytest.raises(ValueError, match="BxHxW"):
+        crop_shapes.parse_shape("16x48")
+
+
 def test_merge_xla_flags_keeps_the_users_setting():
     merged = runtime.merge_xla_flags(
         "--xla_cpu_use_thunk_runtime=false --xla_cpu_experimental_ynn_fusion_type=dot",
