@@ -2,7 +2,14 @@
 
 import dataclasses
 
-from sgl_jax.config import Config, DataConfig, ModelConfig, SelectionConfig, TrainConfig
+from sgl_jax.config import (
+    Config,
+    DataConfig,
+    LossConfig,
+    ModelConfig,
+    SelectionConfig,
+    TrainConfig,
+)
 
 
 def get_config(preset: str = "cpu") -> Config:
@@ -13,6 +20,12 @@ def get_config(preset: str = "cpu") -> Config:
         # alpha 0.7, the low end of the paper's 0.70-0.95 (at 3000 stage-1 steps every alpha in
         # 0.0-0.8 worked without a PnP failure; docs/ACCURACY.md has the sweeps).
         selection=SelectionConfig(alpha=0.7),
+        # DSAC*'s centre target: on crops (below) the patch grid lands at every phase, and the
+        # default confidence-anchored target stopped settling on the centre pixel, so the
+        # confidence had to guess which pixel a point stood for; with the pixel fixed the main
+        # job went 6.2 / 5.9 / 6.2 -> 5.7 / 4.5 / 5.9 cm (seeds 0 / 1 / 2, docs/ACCURACY.md
+        # session 9).
+        loss=LossConfig(coord_target="centre"),
         # Photometric augmentation only, and a strong one: the test sequence's lamp combination
         # is in no training sequence (jitter 0.3 brought the test points' median error from 7.5
         # to 6.8 cm), while the geometric part (scale/rotation) slowed convergence too much for
@@ -54,6 +67,7 @@ def get_config(preset: str = "cpu") -> Config:
             config,
             model=ModelConfig(),
             selection=SelectionConfig(),
+            loss=LossConfig(),  # whole frames: the paper's pairing (see the cpu preset)
             data=DataConfig(),
             train=TrainConfig(),
         )
