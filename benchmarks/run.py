@@ -49,10 +49,12 @@ def plan(smoke: bool):
         fwd = [Shape("paper", 480, 640), Shape("paper", *cpu_sizes[0])]
         fwd += [Shape("cpu", 480, 640)] + [Shape("cpu", h, w) for h, w in cpu_sizes]
         train = [Shape("paper", 480, 640), Shape("paper", *cpu_sizes[0])]
-        train += [Shape("cpu", *cpu_sizes[0], cases.load_preset("7scenes", "cpu").train.batch_size)]
-        train += [
-            Shape("cpu", *cpu_sizes[1], cases.load_preset("synthetic", "cpu").train.batch_size)
-        ]
+        # The CPU presets' own stage-1 batches: batch_size training crops where they crop.
+        for dataset in ("7scenes", "synthetic"):
+            preset = cases.load_preset(dataset, "cpu")
+            crop = (preset.data.crop_height, preset.data.crop_width)
+            size = crop if crop[0] else (preset.data.image_height, preset.data.image_width)
+            train.append(Shape("cpu", *size, preset.train.batch_size))
         predict = Shape("paper", 480, 640)
         rss = Shape("paper", 480, 640)
     entries = [(f"forward/{s.tag}", partial(cases.run_forward, shape=s)) for s in fwd]

@@ -2,7 +2,14 @@
 
 import dataclasses
 
-from sgl_jax.config import Config, DataConfig, ModelConfig, SelectionConfig, TrainConfig
+from sgl_jax.config import (
+    Config,
+    DataConfig,
+    LossConfig,
+    ModelConfig,
+    SelectionConfig,
+    TrainConfig,
+)
 
 
 def get_config(preset: str = "paper") -> Config:
@@ -16,18 +23,21 @@ def get_config(preset: str = "paper") -> Config:
     if preset == "paper":
         return config
     if preset == "cpu":
-        # Tuned on the real redkitchen-dev split (docs/ACCURACY.md, rows rk-*): the synthetic
-        # schedule (rate 1e-3, short warmup, 4 images a step) instead of the paper's slow one,
+        # Tuned on the real redkitchen-dev split (docs/ACCURACY.md, rows rk-*, s8-rk-*, s9-rk-*):
+        # the synthetic schedule (rate 1e-3, short warmup) instead of the paper's slow one,
         # DSAC*'s geometric augmentation kept (real test views are new viewpoints) plus strong
-        # photometric jitter. Stage 2 is off: within the 60-minute CPU budget its bundle
-        # preparation and steps were not measured to pay (on the synthetic scene 30 BA steps
-        # changed the test median by 0.4 cm). alpha 0.5: at the paper's 0.8 the dynamic
-        # threshold kept 1% of this net's patches (a few patches' confidences dominate the
-        # maximum) and PnP failed on 14 of 100 frames.
+        # photometric jitter. Since session 9 it trains, like the synthetic preset, on 16
+        # random 80x64 windows of 16 frames a step with the centre coordinate target, 12,000
+        # steps (38 min of training on the shared 2 cores): 17.5 cm / 4.51 deg at alpha 0 and
+        # 18.7 cm at 0.2 against 22.2 cm at the whole-frame preset's best alpha. With crops the
+        # confidence's range is wide (a few patches dominate the dynamic threshold's maximum),
+        # so alpha 0.2 (0.5 keeps 26 % of the patches and gives 39.7 cm). Stage 2 is off:
+        # 200 BA steps on the whole-frame net left its best alpha at 22.2 cm.
         return dataclasses.replace(
             config,
             model=ModelConfig(width=0.25, spatial_layers=4),
-            selection=SelectionConfig(alpha=0.5),
+            selection=SelectionConfig(alpha=0.2),
+            loss=LossConfig(coord_target="centre"),
             data=dataclasses.replace(
                 config.data,
                 image_height=240,
@@ -35,10 +45,12 @@ def get_config(preset: str = "paper") -> Config:
                 aug_brightness=0.3,
                 aug_contrast=0.3,
                 aug_saturation=0.2,
+                crop_width=80,
+                crop_height=64,
             ),
             train=TrainConfig(
-                batch_size=4,
-                stage1_steps=4500,
+                batch_size=16,
+                stage1_steps=12000,
                 stage2_steps=0,
                 learning_rate=1e-3,
                 warmup_steps=100,
