@@ -7,7 +7,8 @@ For a preset's net (default: the synthetic CPU preset, the main job's), compiles
 times the shapes alternately (``benchmarks.timing.time_alternating``, so all see the same
 machine load). Reported per shape: median / min / max ms, pixels a step, ms per 1000 pixels,
 and the ratio of its pixel throughput to the preset's whole-frame batch (``batch_size`` frames
-at ``image_height x image_width``, measured in the same run). XLA:CPU's cost per pixel is not
+at ``image_height x image_width``; for a preset that crops, the 4 whole frames it trained on
+before, :data:`WHOLE_FRAMES_A_STEP`), measured in the same run. XLA:CPU's cost per pixel is not
 flat in the batch's size (cache-sized working sets), and the crop shape trades frames a step
 against steps a second: this is the figure that choice rests on (docs/PERFORMANCE.md).
 """
@@ -22,6 +23,9 @@ from pathlib import Path
 import numpy as np
 
 DEFAULT_SHAPES = ("16x64x80", "16x48x64", "12x64x80", "24x40x56", "20x48x64")
+# The whole-frame reference of a cropping preset: both CPU presets trained 4 whole frames a
+# step before they moved to crops.
+WHOLE_FRAMES_A_STEP = 4
 
 
 def parse_shape(text: str) -> tuple[int, int, int]:
@@ -52,9 +56,8 @@ def run(preset: str, shapes: list[str], repeats: int, smoke: bool = False) -> di
             data=dataclasses.replace(config.data, image_height=24, image_width=32),
         )
     data, batch_size = config.data, config.train.batch_size
-    reference = f"{batch_size}x{data.image_height}x{data.image_width}"
-    if data.crop_width:
-        reference = f"4x{data.image_height}x{data.image_width}"  # whole frames: 4 a step
+    frames = WHOLE_FRAMES_A_STEP if data.crop_width else batch_size
+    reference = f"{frames}x{data.image_height}x{data.image_width}"
     names = [reference] + [s for s in shapes if s != reference]
     params = cases.random_params(config.model)
     steps = {}

@@ -191,6 +191,8 @@ def source_window(warp: Warp, in_size: tuple[int, int]) -> tuple[int, int, int, 
     if np.any(source[:, 2] <= 0):  # the output sees beyond the source's horizon
         return 0, 0, in_size[0], in_size[1]
     source = source[:, :2] / source[:, 2:]
+    # 2 px for bilinear's second tap and the corners' rounding, 3 sigma (+1 for OpenCV's
+    # rounding of the kernel size) for the prefilter, which is 0 when nothing shrinks.
     margin = 2 + int(np.ceil(3 * _prefilter_sigma(warp))) + 1
     x0, y0 = np.floor(source.min(axis=0)).astype(int) - margin
     x1, y1 = np.ceil(source.max(axis=0)).astype(int) + margin
@@ -283,10 +285,8 @@ def augment_frame(
     # crop reads a fraction of its frame); the result equals the whole frame's.
     x0, y0, x1, y1 = source_window(warp, in_size)
     window = dataclasses.replace(warp, homography=warp.homography @ _translation(x0, y0))
+    source = image[y0:y1, x0:x1]
     if rng is not None:
-        pivot = mean_luma(image)
-        image = jitter_colors(image[y0:y1, x0:x1], rng, config, pivot_luma=pivot)
-    else:
-        image = image[y0:y1, x0:x1]
-    out_image, out_depth = warp_image(image, window), warp_depth(depth[y0:y1, x0:x1], window)
+        source = jitter_colors(source, rng, config, pivot_luma=mean_luma(image))
+    out_image, out_depth = warp_image(source, window), warp_depth(depth[y0:y1, x0:x1], window)
     return out_image, out_depth, warp.K, warp.cam_to_world
