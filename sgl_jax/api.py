@@ -23,7 +23,7 @@ import numpy as np
 
 from sgl_jax import checkpoint, geometry
 from sgl_jax.config import ModelConfig, PnPConfig, SelectionConfig
-from sgl_jax.keypoints import select_keypoints
+from sgl_jax.keypoints import NO_SHIFT, ViewShifts, check_shifts, grid_views, select_views
 from sgl_jax.model import SGLParams, apply, init_params
 from sgl_jax.pnp import solve_pnp_ransac
 
@@ -68,16 +68,22 @@ def localize(
     K: jax.Array,
     alpha: float | jax.Array,
     pnp_config: PnPConfig | None = None,
+    view_shifts: ViewShifts = NO_SHIFT,
 ) -> Prediction:
     """Keypoint selection + PnP on one image's network outputs.
 
-    ``coords [h, w, 3]`` world metres, ``conf [h, w, 64]``, ``K [3, 3]``; jit/vmap-able.
+    ``coords [h, w, 3]`` world metres, ``conf [h, w, 64]``, ``K [3, 3]``; jit/vmap-able. With
+    ``V`` test-time grid views (``view_shifts``, :func:`sgl_jax.keypoints.grid_views`) the
+    outputs are ``[V, h, w, ...]`` and the patches of every view go to one PnP.
     """
-    chex.assert_rank([coords, conf, K], [3, 3, 2])
-    grid_h, grid_w = conf.shape[:2]
-    chex.assert_shape(coords, (grid_h, grid_w, 3))
-    keypoints = select_keypoints(conf, alpha)
-    points = coords.reshape(grid_h * grid_w, 3)
+    view_shifts = check_shifts(view_shifts)
+    if coords.ndim == 3:
+        coords, conf = coords[None], conf[None]
+    chex.assert_rank([coords, conf, K], [4, 4, 2])
+    views, grid_h, grid_w = conf.shape[:3]
+    chex.assert_shape(coords, (len(view_shifts), grid_h, grid_w, 3))
+    keypoints = select_views(conf, alpha, jnp.asarray(view_shifts, jnp.float32))
+    points = coords.reshape(views * grid_h * grid_w, 3)
     pose = solve_pnp_ransac(points, keypoints.pixels, keypoints.mask, K, pnp_config)
     return Prediction(
         R=pose.R,
@@ -90,7 +96,7 @@ def localize(
         confidence=keypoints.confidence,
         mask=keypoints.mask,
         inlier_mask=pose.inlier_mask,
-        conf_map=conf,
+        conf_map=conf[0],
     )
 
 
@@ -121,10 +127,13 @@ def predict(
     *,
     alpha: float | jax.Array | None = None,
     pnp_config: PnPConfig | None = None,
+    view_shifts: ViewShifts = NO_SHIFT,
 ) -> Prediction:
     """Camera pose of ``image [H, W, 3]`` uint8 RGB (any size >= 8x8) with intrinsics K [3, 3].
 
     ``alpha``: confidence ratio of the dynamic threshold (default ``SelectionConfig().alpha``).
+    ``view_shifts``: test-time grid views (``SelectionConfig.view_shifts``; default the
+    paper's single view), each view's patches pooled into the one PnP.
     Raises ``TypeError`` / ``ValueError`` for a non-uint8 image, a wrong rank, an image smaller
     than one patch, or K not a valid 3x3 pinhole matrix (checked when K is concrete).
     """
@@ -135,5 +144,8 @@ def predict(
         K = np.asarray(K, np.float64)
     patch = params.config.patch_size
     _validate(image, K, alpha, patch)
-    coords, conf = apply(params, crop_to_patches(jnp.asarray(image), patch)[None])
-    return localize(coords[0], conf[0], jnp.asarray(K, jnp.float32), alpha, pnp_config)
+    view_shifts = check_shifts(view_shifts, patch)
+    views = grid_views(crop_to_patches(jnp.asarray(image), patch)[None], view_shifts, patch)
+    coords, conf = apply(params, views)
+    K = jnp.asarray(K, jnp.float32)
+    return localize(coords, conf, K, alpha, pnp_config, view_shifts)

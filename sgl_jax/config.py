@@ -73,6 +73,10 @@ class SelectionConfig:
     """Keypoint refinement and the dynamic threshold (paper Eqs. B_uv, Thresh, Fine_uv)."""
 
     alpha: float = 0.8  # Thresh = alpha * max(c) + (1 - alpha) * min(c); paper: 0.70 to 0.95
+    # Test-time grid views (not in the paper; keypoints.grid_views): (dx, dy) pixel shifts of
+    # the patch grid, each view's patches pooled into the one PnP of the image. The paper's
+    # single view is ((0, 0),).
+    view_shifts: tuple = ((0, 0),)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -275,10 +279,14 @@ def _parse_value(text: str, current: Any) -> Any:
     if isinstance(current, float):
         return float(text)
     if isinstance(current, tuple):
-        # a flat tuple of numbers, comma separated ("" is the empty tuple)
+        # numbers, comma separated ("" is the empty tuple); a tuple of tuples takes its inner
+        # tuples colon separated ("0:0,4:4")
+        items = [item for item in text.split(",") if item.strip()]
         if any(isinstance(item, tuple) for item in current):
-            raise ValueError(f"nested tuples cannot be set from the command line, got {text!r}")
-        return tuple(float(item) for item in text.split(",") if item.strip())
+            if not all(":" in item for item in items):
+                raise ValueError(f"a nested tuple takes items like 5:5 (a:b,c:d), got {text!r}")
+            return tuple(tuple(float(x) for x in item.split(":")) for item in items)
+        return tuple(float(item) for item in items)
     return text
 
 

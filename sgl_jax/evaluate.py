@@ -95,12 +95,15 @@ def _localize_impl(
     alphas: jax.Array,
     pnp_config: config_lib.PnPConfig,
     workers: int,
+    shifts: keypoints.ViewShifts = keypoints.NO_SHIFT,
 ) -> _Localized:
-    """``images [B, H, W, 3]`` uint8, ``K [B, 3, 3]``, ``alphas [A]``: network, selection for
-    every alpha and PnP for every (alpha, image), the last in one host callback."""
-    coords, conf = model.apply(params, images)
-    points = coords.reshape(coords.shape[0], -1, 3)
-    kp = keypoints.select_alphas(conf, alphas)
+    """``images [B, H, W, 3]`` uint8, ``K [B, 3, 3]``, ``alphas [A]``: network (on every grid
+    view of ``shifts``), selection for every alpha and PnP for every (alpha, image), the last
+    in one host callback. ``conf`` is the first view's ``[B, h, w, 64]``."""
+    coords, conf = model.apply(params, keypoints.grid_views(images, shifts))
+    points = keypoints.view_points(coords, len(shifts))
+    kp = keypoints.select_alphas(conf, alphas, shifts)
+    conf = keypoints.split_views(conf, len(shifts))[0]
     solve = functools.partial(pnp.solve_pnp_ransac_timed, config=pnp_config, workers=workers)
     per_alpha = jax.vmap(jax.vmap(solve), in_axes=(None, 0, 0, None))
     pose, solve_ms, call_ms = per_alpha(points, kp.pixels, kp.mask, K)
@@ -109,7 +112,7 @@ def _localize_impl(
 
 
 # Module-level so the compile cache outlives one call (its size is what the tests check).
-_localize = jax.jit(_localize_impl, static_argnames=("pnp_config", "workers"))
+_localize = jax.jit(_localize_impl, static_argnames=("pnp_config", "workers", "shifts"))
 
 
 class _Batch(NamedTuple):
@@ -224,7 +227,8 @@ def _run(
     try:
         for batch in batches:
             args = (params, batch.images, batch.K.astype(np.float32), alpha_array)
-            static = (config.pnp, config.eval.pnp_workers)
+            shifts = keypoints.check_shifts(config.selection.view_shifts, params.config.patch_size)
+            static = (config.pnp, config.eval.pnp_workers, shifts)
             if start is None:
                 # Compile outside the timed region: frames/s is the steady-state throughput.
                 jax.block_until_ready(_localize(*args, *static))

@@ -32,7 +32,7 @@ import jax
 import numpy as np
 
 from sgl_jax import config as config_lib
-from sgl_jax import localize
+from sgl_jax import keypoints, localize
 from sgl_jax.config import Config
 
 FORMAT_VERSION = 1
@@ -204,9 +204,12 @@ class ExportedModel:
         if K is None:
             K = self.default_K((image.shape[1], image.shape[0]))
         prepared, K = localize.prepare_image(image, K, None, self.config.model.patch_size)
-        coords, conf = self.forward(prepared[None])
+        shifts = self.config.selection.view_shifts
+        views = keypoints.grid_views(prepared[None], shifts, self.config.model.patch_size)
+        coords, conf = self.forward(np.asarray(views))
         alpha = self.config.selection.alpha if alpha is None else alpha
-        return localize.solve_batch(coords, conf, K[None], ["image"], alpha, self.config.pnp)[0]
+        pnp_config = self.config.pnp
+        return localize.solve_batch(coords, conf, K[None], ["image"], alpha, pnp_config, shifts)[0]
 
 
 def load(directory: str | Path) -> ExportedModel:

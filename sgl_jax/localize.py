@@ -7,9 +7,10 @@ Owns what ``bin/localize`` and the exported model (:mod:`sgl_jax.export`) share:
   scaled with it (``K' = diag(sx, sy, 1) K``, exact for pixel centres at +0.5, which is how
   ``cv2.resize`` samples); then it is cropped at the bottom/right to whole 8x8 patches (K
   unchanged, as ``sgl_jax.predict`` does). Poses do not depend on the resize.
-- :func:`solve_batch`: network outputs ``[B, h, w, ...]`` to poses: keypoint selection
-  (:func:`sgl_jax.keypoints.select_keypoints`, jitted and vmapped) and OpenCV PnP + RANSAC on
-  the host (:func:`sgl_jax.pnp.solve_batch_host`, the batch on a thread pool).
+- :func:`solve_batch`: network outputs ``[B, h, w, ...]`` (or ``[V * B, ...]`` on the test-time
+  grid views, :func:`sgl_jax.keypoints.grid_views`) to poses: keypoint selection
+  (:func:`sgl_jax.keypoints.select_alphas`, jitted) and OpenCV PnP + RANSAC on the host
+  (:func:`sgl_jax.pnp.solve_batch_host`, the batch on a thread pool).
 - :func:`localize_items`: a stream of (name, image, K) items through any ``network(images
   [B, H, W, 3] uint8) -> (coords, conf)`` in fixed-size batches (padded, so each image size
   compiles once); an item that failed to load passes through as a failure line.
@@ -157,9 +158,12 @@ def prepare_image(
     return image[: height - height % patch_size, : width - width % patch_size], K
 
 
-@jax.jit
-def _select(conf: jax.Array, alpha: jax.Array) -> keypoints.Keypoints:
-    return keypoints.select_batch(conf, alpha)
+@functools.partial(jax.jit, static_argnames="shifts")
+def _select(
+    coords: jax.Array, conf: jax.Array, alpha: jax.Array, shifts: keypoints.ViewShifts
+) -> tuple[jax.Array, keypoints.Keypoints]:
+    kp = keypoints.select_alphas(conf, alpha[None], shifts)
+    return keypoints.view_points(coords, len(shifts)), jax.tree_util.tree_map(lambda x: x[0], kp)
 
 
 def solve_batch(
@@ -169,15 +173,19 @@ def solve_batch(
     names: list[str],
     alpha: float,
     pnp_config: PnPConfig | None = None,
+    shifts: keypoints.ViewShifts = keypoints.NO_SHIFT,
 ) -> list[LocalizeResult]:
-    """Poses of the first ``len(names)`` images of ``coords [B, h, w, 3]``, ``conf [B, h, w,
-    64]`` with intrinsics ``Ks [>= len(names), 3, 3]`` (rows past ``len(names)`` are padding)."""
+    """Poses of the first ``len(names)`` images of ``coords [V * B, h, w, 3]``, ``conf [V * B,
+    h, w, 64]`` (the network on :func:`sgl_jax.keypoints.grid_views` of ``shifts``; V = 1 by
+    default) with intrinsics ``Ks [>= len(names), 3, 3]`` (rows past ``len(names)`` are
+    padding)."""
     chex.assert_rank([coords, conf], 4)
     chex.assert_equal_shape_prefix([coords, conf], 3)
-    kp = _select(jnp.asarray(conf), jnp.asarray(alpha, jnp.float32))
-    points, pixels, mask, confidence = jax.device_get(
-        (jnp.reshape(coords, (coords.shape[0], -1, 3)), kp.pixels, kp.mask, kp.confidence)
+    shifts = keypoints.check_shifts(shifts, round(conf.shape[-1] ** 0.5))
+    points, kp = _select(
+        jnp.asarray(coords), jnp.asarray(conf), jnp.asarray(alpha, jnp.float32), shifts
     )
+    points, pixels, mask, confidence = jax.device_get((points, kp.pixels, kp.mask, kp.confidence))
     count = len(names)
     poses, _ = pnp.solve_batch_host(
         points[:count], pixels[:count], mask[:count], np.asarray(Ks)[:count], pnp_config
@@ -212,6 +220,7 @@ def localize_items(
     *,
     alpha: float,
     pnp_config: PnPConfig | None = None,
+    shifts: keypoints.ViewShifts = keypoints.NO_SHIFT,
     batch_size: int = 4,
     short_side: int | None = None,
     patch_size: int = 8,
@@ -234,9 +243,9 @@ def localize_items(
         Ks = np.tile(np.eye(3), (batch_size, 1, 1))
         for row, (_, _, image, K) in enumerate(group):
             images[row], Ks[row] = image, K
-        coords, conf = network(images)
+        coords, conf = network(np.asarray(keypoints.grid_views(images, shifts, patch_size)))
         names = [name for _, name, _, _ in group]
-        solved = solve_batch(coords, conf, Ks, names, alpha, pnp_config)
+        solved = solve_batch(coords, conf, Ks, names, alpha, pnp_config, shifts)
         for (index, _, _, _), result in zip(group, solved, strict=True):
             pending[index] = result
 

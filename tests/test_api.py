@@ -138,3 +138,34 @@ def test_localize_recovers_pose_from_exact_maps():
     np.testing.assert_allclose(out.R, R, atol=1e-4)
     np.testing.assert_allclose(out.t, t, atol=1e-4)
     np.testing.assert_allclose(out.pixels, pixels.reshape(-1, 2))
+
+
+def test_predict_with_grid_views_is_one_pnp_over_every_views_patches(params):
+    """The shifted, edge-padded images through the network, their keypoints moved by the
+    shift, the patches past the image dropped, one dynamic threshold over the rest, one host
+    PnP: the same pose and correspondences."""
+    image, alpha, shifts = _image(2, 32, 48), 0.3, ((0, 0), (4, 4))
+    out = jax.jit(
+        lambda p, x: sgl_jax.predict(p, x, K, alpha=alpha, pnp_config=PNP, view_shifts=shifts)
+    )(params, image)
+    points, pixels, scores, inside = [], [], [], []
+    for dx, dy in shifts:
+        view = np.pad(image[dy:, dx:], ((0, dy), (0, dx), (0, 0)), mode="edge")
+        coords, conf = _forward(params, jnp.asarray(view[None]))
+        kp = select_keypoints(conf[0], 0.0)
+        points.append(np.asarray(coords[0]).reshape(-1, 3))
+        pixels.append(np.asarray(kp.pixels) + [dx, dy])
+        scores.append(np.asarray(kp.confidence))
+        origins = pixels[-1] - np.asarray(kp.offsets) - 0.5  # each patch's top-left pixel
+        inside.append(np.all(origins + 8 <= [48, 32], axis=1))
+    points, pixels, scores, inside = (np.concatenate(a) for a in (points, pixels, scores, inside))
+    assert 0 < inside.sum() < len(inside)
+    kept = scores[inside]
+    mask = inside & (scores >= alpha * kept.max() + (1 - alpha) * kept.min())
+    pose = solve_pnp_ransac_host(points, pixels, mask, K, PNP)
+    assert out.pixels.shape == (2 * 4 * 6, 2) and out.conf_map.shape == (4, 6, 64)
+    np.testing.assert_allclose(out.coordinates, points, atol=1e-5)
+    np.testing.assert_array_equal(out.pixels, pixels)
+    np.testing.assert_array_equal(out.mask, mask)
+    assert bool(out.success) == bool(pose.success)
+    np.testing.assert_allclose(out.cam_to_world, pose.cam_to_world, atol=1e-4)

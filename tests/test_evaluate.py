@@ -52,7 +52,7 @@ def params(frames):
 
 
 # Jitted to compile once instead of dispatching op by op; still one image, no batch.
-predict = jax.jit(sgl_jax.predict, static_argnames="pnp_config")
+predict = jax.jit(sgl_jax.predict, static_argnames=("pnp_config", "view_shifts"))
 
 
 def _config(**pnp):
@@ -80,6 +80,30 @@ def test_padded_last_batch_matches_unbatched_predict(params, frames):
     # Evaluating again (other frame count, same batch size) reuses the compiled network.
     evaluate.evaluate_scene(params, [frames[0]], config, batch_size=BATCH, progress=False)
     assert evaluate._localize._cache_size() == before + 1
+
+
+def test_grid_views_in_batches_match_predict_with_the_same_views(params, frames):
+    shifts = ((0, 0), (4, 0), (0, 4))
+    config = _config()
+    config = dataclasses.replace(
+        config, selection=dataclasses.replace(config.selection, view_shifts=shifts)
+    )
+    result = evaluate.evaluate_scene(params, frames, config, batch_size=BATCH, progress=False)
+    assert any(r["success"] for r in result["frames"])
+    for record in result["frames"]:
+        frame = frames[record["index"]]
+        expected = predict(
+            params,
+            frame.image,
+            frame.K,
+            alpha=config.selection.alpha,
+            pnp_config=config.pnp,
+            view_shifts=shifts,
+        )
+        assert record["kept"] == int(np.sum(expected.mask))
+        assert record["success"] == bool(expected.success)
+        if record["success"]:
+            np.testing.assert_allclose(record["cam_to_world"], expected.cam_to_world, atol=1e-3)
 
 
 def test_errors_follow_the_predicted_pose(params, frames):
@@ -112,9 +136,9 @@ def test_sweep_runs_the_network_once_per_frame(params, frames, monkeypatch):
     calls = []
     localize = evaluate._localize
 
-    def counting(p, images, K, alphas, pnp_config, workers):
+    def counting(p, images, K, alphas, pnp_config, workers, shifts):
         calls.append((images.shape[0], alphas.shape[0]))
-        return localize(p, images, K, alphas, pnp_config, workers)
+        return localize(p, images, K, alphas, pnp_config, workers, shifts)
 
     monkeypatch.setattr(evaluate, "_localize", counting)
     alphas = [0.5, 0.8, 0.95]

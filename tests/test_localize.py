@@ -12,7 +12,7 @@ from sgl_jax import checkpoint, geometry, localize
 from sgl_jax.cli import localize as localize_cli
 from sgl_jax.config import Config, DataConfig, PnPConfig, save_json
 
-predict = jax.jit(sgl_jax.predict, static_argnames="pnp_config")
+predict = jax.jit(sgl_jax.predict, static_argnames=("pnp_config", "view_shifts"))
 ALPHA = 0.8
 
 
@@ -98,6 +98,23 @@ def test_batched_localization_equals_predict_in_order_with_bad_items(params, fra
             inliers = np.asarray(want.inlier_mask)
             assert result.confidence == pytest.approx(float(want.confidence[inliers].mean()))
     assert solved > 0
+
+
+def test_batched_localization_with_grid_views_equals_predict(params, frames):  # noqa: F811
+    shifts = ((0, 0), (4, 4))
+    items = [localize.Item(f"f{i}", frames[i].image, frames.K(0)) for i in range(3)]
+    network, calls = _network(params)
+    results = list(
+        localize.localize_items(
+            network, items, alpha=ALPHA, shifts=shifts, batch_size=2, progress=False
+        )
+    )
+    assert set(calls) == {(2 * 2, 48, 64, 3)}  # two views of a padded batch of two
+    for item, result in zip(items, results, strict=True):
+        want = predict(params, item.image, item.K, alpha=ALPHA, view_shifts=shifts)
+        assert result.success == bool(want.success) and result.kept == int(np.sum(want.mask))
+        if result.success:
+            np.testing.assert_allclose(result.t, want.t, atol=1e-4)
 
 
 @pytest.fixture()

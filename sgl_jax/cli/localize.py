@@ -75,6 +75,7 @@ def main(argv: list[str] | None = None) -> int:
             items,
             alpha=config.selection.alpha if args.alpha is None else args.alpha,
             pnp_config=config.pnp,
+            shifts=config.selection.view_shifts,
             batch_size=args.batch or config.eval.batch_size,
             short_side=short_side,
             patch_size=config.model.patch_size,
