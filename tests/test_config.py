@@ -5,6 +5,7 @@ import dataclasses
 import pytest
 
 from sgl_jax import config as cfg
+from sgl_jax import keypoints
 
 
 @pytest.mark.parametrize("dataset", ["7scenes", "cambridge", "synthetic"])
@@ -15,6 +16,7 @@ def test_presets_load(dataset, preset):
     assert config.loss.beta == 100.0 and config.loss.gamma == 0.25
     if preset == "paper":  # the paper's range; the CPU demo's lower alpha is a measured choice
         assert 0.7 <= config.selection.alpha <= 0.95
+        assert config.selection.view_shifts == ((0, 0),)  # the paper's single view
     assert config.model.patch_size == 8
 
 
@@ -55,3 +57,13 @@ def test_missing_preset_module_is_named_and_other_import_errors_pass_through(mon
     monkeypatch.setattr(cfg.importlib, "import_module", broken_preset)
     with pytest.raises(ModuleNotFoundError, match="some_dependency"):
         cfg.load_preset("synthetic")
+
+
+def test_view_shifts_are_settable_from_the_command_line_and_survive_json(tmp_path):
+    config = cfg.override(cfg.Config(), ["selection.view_shifts=0:0,4:0,0:4"])
+    assert keypoints.check_shifts(config.selection.view_shifts) == ((0, 0), (4, 0), (0, 4))
+    cfg.save_json(config, tmp_path / "c.json")
+    again = cfg.load_json(cfg.Config, tmp_path / "c.json")
+    assert keypoints.check_shifts(again.selection.view_shifts) == ((0, 0), (4, 0), (0, 4))
+    with pytest.raises(ValueError, match="5:5"):
+        cfg.override(config, ["selection.view_shifts=4,4"])
