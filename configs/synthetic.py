@@ -19,7 +19,11 @@ def get_config(preset: str = "cpu") -> Config:
         model=ModelConfig(width=0.25, spatial_layers=4),
         # alpha 0.7, the low end of the paper's 0.70-0.95 (at 3000 stage-1 steps every alpha in
         # 0.0-0.8 worked without a PnP failure; docs/ACCURACY.md has the sweeps).
-        selection=SelectionConfig(alpha=0.7),
+        # Four test-time grid views (keypoints.grid_views, not in the paper): the patches of
+        # the image and of its copies with the patch grid moved by 4 px go to one PnP; on the
+        # same three 6000-step nets 5.7 / 4.5 / 5.9 -> 4.8 / 3.6 / 4.9 cm (docs/ACCURACY.md,
+        # session 10).
+        selection=SelectionConfig(alpha=0.7, view_shifts=((0, 0), (4, 0), (0, 4), (4, 4))),
         # DSAC*'s centre target: on crops (below) the patch grid lands at every phase, and the
         # default confidence-anchored target stopped settling on the centre pixel, so the
         # confidence had to guess which pixel a point stood for; with the pixel fixed the main
