@@ -219,6 +219,8 @@ def _run(
     chex.assert_rank(alpha_array, 1)
     records: list[list[dict]] = [[] for _ in alphas]
     unusable: list[dict] = []
+    shifts = keypoints.check_shifts(config.selection.view_shifts, params.config.patch_size)
+    static = (config.pnp, config.eval.pnp_workers, shifts)
     batches = pipeline.prefetch(
         _batches(frames, batch_size, params.config.patch_size, unusable), config.eval.prefetch
     )
@@ -227,8 +229,6 @@ def _run(
     try:
         for batch in batches:
             args = (params, batch.images, batch.K.astype(np.float32), alpha_array)
-            shifts = keypoints.check_shifts(config.selection.view_shifts, params.config.patch_size)
-            static = (config.pnp, config.eval.pnp_workers, shifts)
             if start is None:
                 # Compile outside the timed region: frames/s is the steady-state throughput.
                 jax.block_until_ready(_localize(*args, *static))
