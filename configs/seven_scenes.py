@@ -24,21 +24,21 @@ def get_config(preset: str = "paper") -> Config:
         return config
     if preset == "cpu":
         # Tuned on the real redkitchen-dev split (docs/ACCURACY.md, rows rk-*, s8-rk-* to
-        # s10-rk-*): the synthetic schedule (rate 1e-3, short warmup) instead of the paper's
+        # s11-rk-*): the synthetic schedule (rate 1e-3, short warmup) instead of the paper's
         # slow one, DSAC*'s geometric augmentation kept (real test views are new viewpoints)
         # plus strong photometric jitter. Like the synthetic preset it trains on 16 random
         # 80x64 windows of 16 frames a step with the centre coordinate target; 28,000 steps
-        # (about 46 min of training on 2 quiet cores at 10.2 steps/s): 11.8 cm / 3.39 deg at
-        # alpha 0.2 against 18.7 cm after 12,000 steps (session 10). With crops the
-        # confidence's range is wide (a few patches dominate the dynamic threshold's maximum),
-        # so alpha 0.2 (0.6 gives 22.3 cm, 0.9 fails on 83 of 100 frames). Stage 2 is off:
-        # 200 BA steps on the whole-frame net left its best alpha at 22.2 cm.
+        # (about 46 min of training on 2 quiet cores at 10.2 steps/s). Measured at the
+        # training size (session 11; before, test frames met the net at their 640x480):
+        # 7.1 cm / 1.85 deg at alpha 0.2 against 8.8 cm after 12,000 steps; alpha 0 to 0.2
+        # are alike (7.0-7.1 cm), 0.6 gives 10.7 cm and 0.9 fails on 49 of 100 frames (with
+        # crops a few patches dominate the dynamic threshold's maximum). One test view: the
+        # synthetic preset's four grid views give 7.9 cm here. Stage 2 is off: 200 BA steps
+        # on the whole-frame net left its best alpha at 22.2 cm.
         return dataclasses.replace(
             config,
             model=ModelConfig(width=0.25, spatial_layers=4),
-            # Four test-time grid views as in the synthetic preset: 11.8 -> 11.3 cm, 3.39 ->
-            # 3.19 deg at alpha 0.2 on the same 28,000-step net (docs/ACCURACY.md, session 10).
-            selection=SelectionConfig(alpha=0.2, view_shifts=((0, 0), (4, 0), (0, 4), (4, 4))),
+            selection=SelectionConfig(alpha=0.2),
             loss=LossConfig(coord_target="centre"),
             data=dataclasses.replace(
                 config.data,

@@ -32,6 +32,7 @@ import numpy as np
 
 from sgl_jax import geometry, keypoints, losses, metrics, model, pnp
 from sgl_jax.config import Config
+from sgl_jax.data.pipeline import network_frame
 from sgl_jax.data.targets import patch_targets
 from sgl_jax.model import SGLParams
 from sgl_jax.progress import progress_bar
@@ -126,8 +127,9 @@ def diagnose_frames(
         raise ValueError(f"every must be >= 1, got {every}")
     alpha = config.selection.alpha if alpha is None else float(alpha)
     indices = range(0, len(frames), every)
+    patch = params.config.patch_size
     records = [
-        diagnose_frame(params, frames[i], config, alpha)
+        diagnose_frame(params, network_frame(frames[i], config.data, patch), config, alpha)
         for i in progress_bar(indices, desc="diagnose", unit="frame", disable=not progress)
     ]
     summary: dict[str, Any] = {}
@@ -184,7 +186,7 @@ def kept_point_curve(
     for index in progress_bar(
         range(0, len(frames), every), desc="kept points", disable=not progress
     ):
-        frame = frames[index]
+        frame = network_frame(frames[index], config.data, patch)
         height = frame.image.shape[0] // patch * patch
         width = frame.image.shape[1] // patch * patch
         coords, conf, errors = _network_and_errors(
@@ -265,7 +267,7 @@ def pixel_choice(
     for index in progress_bar(
         range(0, len(frames), every), desc="pixel choice", disable=not progress
     ):
-        frame = frames[index]
+        frame = network_frame(frames[index], config.data, patch)
         height = frame.image.shape[0] // patch * patch
         width = frame.image.shape[1] // patch * patch
         conf, pixels = jax.device_get(

@@ -148,12 +148,18 @@ def _frame_name(frames: Sequence, index: int) -> str:
 
 
 def _batches(
-    frames: Sequence, batch_size: int, patch_size: int, unusable: list[dict]
+    frames: Sequence,
+    batch_size: int,
+    data_config: config_lib.DataConfig,
+    patch_size: int,
+    unusable: list[dict],
 ) -> Iterator[_Batch]:
     """Fixed-size batches of frames; a frame that cannot be used is appended to ``unusable``.
 
-    Images are cropped at the bottom/right to whole patches (``api.crop_to_patches``, K
-    unchanged); every image must then have the first good frame's size (one batch, one shape).
+    Each frame is first brought to the training size (``pipeline.network_frame``: a net
+    trained at 320x240 is tested at 320x240, whatever the files hold); images are then cropped
+    at the bottom/right to whole patches (``api.crop_to_patches``, K unchanged); every image
+    must then have the first good frame's size (one batch, one shape).
     """
     shape = None
     pending: list[tuple[int, Any, np.ndarray]] = []
@@ -170,7 +176,7 @@ def _batches(
 
     for index in range(len(frames)):
         try:
-            frame = frames[index]
+            frame = pipeline.network_frame(frames[index], data_config, patch_size)
             image = np.asarray(frame.image)
             if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
                 raise ValueError(f"image must be [H, W, 3] uint8, got {image.shape} {image.dtype}")
@@ -222,7 +228,8 @@ def _run(
     shifts = keypoints.check_shifts(config.selection.view_shifts, params.config.patch_size)
     static = (config.pnp, config.eval.pnp_workers, shifts)
     batches = pipeline.prefetch(
-        _batches(frames, batch_size, params.config.patch_size, unusable), config.eval.prefetch
+        _batches(frames, batch_size, config.data, params.config.patch_size, unusable),
+        config.eval.prefetch,
     )
     bar = progress_bar(total=len(frames), desc="evaluate", unit="frame", disable=not progress)
     start = None
@@ -634,7 +641,7 @@ def write_figures(
     subset = [frames[record["index"]] for record in picked]
     alpha = jnp.asarray([result["alpha"]], jnp.float32)
     # The evaluation's own jitted call at its batch size (PnP of these few frames included).
-    for batch in _batches(subset, result["batch_size"], params.config.patch_size, []):
+    for batch in _batches(subset, result["batch_size"], config.data, params.config.patch_size, []):
         out = _localize(
             params,
             batch.images,

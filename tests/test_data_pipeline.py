@@ -84,6 +84,34 @@ def test_without_augmentation_batches_are_the_frames(frames):
         np.testing.assert_allclose(batch["cam_to_world"][slot], frame.cam_to_world, atol=1e-6)
 
 
+def test_network_frame_is_the_unaugmented_training_example_at_the_training_size(tmp_path):
+    write_seven_scenes(tmp_path / "big", size=(64, 48), train=(1,), test=(2,), frames=1)
+    frame = open_scene("big", tmp_path).split("train")[0]
+    half = CONFIG  # 32x24: half the files' size
+    assert (
+        pipeline.network_frame(frame, dataclasses.replace(CONFIG, image_height=48, image_width=64))
+        is frame
+    )
+    sparse = dataclasses.replace(
+        frame,
+        sparse_pixels=np.array([[4.0, 2.0], [63.5, 47.5], [16.0, 12.0]], np.float32),
+        sparse_points=np.arange(9.0).reshape(3, 3),
+    )
+    small = pipeline.network_frame(sparse, half)
+    assert small.image.shape == (24, 32, 3) and small.depth.shape == (24, 32)
+    # Continuous pixel coordinates (corner at 0) scale with the image: K' = diag(.5, .5, 1) K.
+    np.testing.assert_allclose(small.K, np.diag([0.5, 0.5, 1.0]) @ frame.K, atol=1e-9)
+    np.testing.assert_allclose(small.cam_to_world, frame.cam_to_world)
+    np.testing.assert_allclose(small.sparse_pixels, 0.5 * sparse.sparse_pixels, atol=1e-5)
+    np.testing.assert_array_equal(small.sparse_points, sparse.sparse_points)
+    # The same pixels as the training loader's un-augmented example of the frame.
+    example = pipeline.frame_example(frame, half, rng=None)
+    np.testing.assert_array_equal(small.image, example["image"])
+    np.testing.assert_allclose(small.K, example["K"], atol=1e-5)
+    # Downsampling averages: the half-size image's mean stays the frame's.
+    assert abs(small.image.mean() - frame.image.mean()) < 2.0
+
+
 def test_bad_frame_raises_or_is_skipped(tmp_path):
     write_seven_scenes(tmp_path / "room", size=(32, 24), train=(1,), test=(2,), frames=3)
     path = tmp_path / "room/seq-01/frame-000001.color.png"

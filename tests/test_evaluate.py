@@ -11,8 +11,8 @@ import pytest
 
 import sgl_jax
 from sgl_jax import checkpoint, diagnose, evaluate, model
-from sgl_jax.config import Config, LossConfig, ModelConfig, PnPConfig, save_json
-from sgl_jax.data import open_scene, synthetic
+from sgl_jax.config import Config, DataConfig, LossConfig, ModelConfig, PnPConfig, save_json
+from sgl_jax.data import open_scene, pipeline, synthetic
 
 BATCH = 2  # 5 test frames: two full batches and a padded one
 TINY = synthetic.SyntheticSceneConfig(
@@ -55,8 +55,11 @@ def params(frames):
 predict = jax.jit(sgl_jax.predict, static_argnames=("pnp_config", "view_shifts"))
 
 
+TINY_DATA = DataConfig(image_height=TINY.height, image_width=TINY.width)  # the files' size
+
+
 def _config(**pnp):
-    return Config(pnp=dataclasses.replace(PnPConfig(), **pnp))
+    return Config(data=TINY_DATA, pnp=dataclasses.replace(PnPConfig(), **pnp))
 
 
 def test_padded_last_batch_matches_unbatched_predict(params, frames):
@@ -184,8 +187,24 @@ def test_json_round_trip_keeps_failures_infinite(tmp_path):
     assert loaded["frames"][0]["rotation_error_deg"] == math.inf
 
 
+def test_frames_are_evaluated_at_the_training_size(params, frames):
+    # A net trained at half the files' size is tested at that size, as training saw frames.
+    half = dataclasses.replace(_config(), data=DataConfig(image_height=24, image_width=32))
+    result = evaluate.evaluate_scene(params, frames, half, batch_size=BATCH, progress=False)
+    for record in result["frames"]:
+        frame = pipeline.network_frame(frames[record["index"]], half.data)
+        assert frame.image.shape == (24, 32, 3)
+        expected = predict(params, frame.image, frame.K, alpha=half.selection.alpha)
+        assert record["kept"] == int(np.sum(expected.mask))
+        assert record["inliers"] == int(expected.num_inliers)
+    diagnosis = diagnose.diagnose_frames(params, frames, half, alpha=0.0, progress=False)
+    assert {r["kept"] for r in diagnosis["frames"]} == {3 * 4}  # every patch of 32x24
+    (row,) = diagnose.kept_point_curve(params, frames, half, [0.0], progress=False)
+    assert row["kept_frac"] == 1.0 and row["median_cm"] is not None
+
+
 def test_diagnosis_matches_numpy_and_true_points_give_the_true_pose(params, frames):
-    config = Config()
+    config = _config()
     result = diagnose.diagnose_frames(params, frames, config, alpha=0.0, progress=False)
     assert len(result["frames"]) == len(frames)
     frame, record = frames[0], result["frames"][0]
@@ -226,7 +245,7 @@ def test_diagnosis_matches_numpy_and_true_points_give_the_true_pose(params, fram
 
 def test_pixel_choice_matches_numpy(params, frames):
     # Every patch counts (the random net's points land anywhere), one frame.
-    config = Config(loss=LossConfig(metric_inlier_px=1e9))
+    config = Config(data=TINY_DATA, loss=LossConfig(metric_inlier_px=1e9))
     result = diagnose.pixel_choice(params, frames, config, every=len(frames), progress=False)
     frame = frames[0]
     coords, conf = (np.asarray(x[0], np.float64) for x in model.apply(params, frame.image[None]))
@@ -267,7 +286,7 @@ def _bin_eval():
 def workdir(tmp_path_factory, params):
     directory = tmp_path_factory.mktemp("run")
     checkpoint.save_params(directory / "params", params)
-    save_json(dataclasses.replace(Config(), model=params.config), directory / "config.json")
+    save_json(dataclasses.replace(_config(), model=params.config), directory / "config.json")
     return directory
 
 
@@ -368,7 +387,7 @@ def test_load_run_reads_the_training_checkpoint_layout(params, tmp_path):
     checkpoint.save_params(step / "params", params)
     (step / "config").mkdir()
     (step / "config" / "commit_success.txt").write_text("done")
-    run = dataclasses.replace(Config(), model=params.config, pnp=PnPConfig(iterations=123))
+    run = dataclasses.replace(_config(), model=params.config, pnp=PnPConfig(iterations=123))
     save_json(run, step / "config" / "metadata")
     loaded, config = evaluate.load_run(tmp_path, ["selection.alpha=0.9"])
     assert config.pnp.iterations == 123 and config.selection.alpha == 0.9

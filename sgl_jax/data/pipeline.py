@@ -15,6 +15,7 @@ int32. Frames without dense depth (Cambridge) get their SfM points as sparse tar
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import queue
 import threading
@@ -135,6 +136,36 @@ def frame_example(
         coords=coords,
         valid=valid,
         has_depth=np.bool_(frame.depth is not None),
+    )
+
+
+def network_frame(frame: Frame, config: DataConfig, patch_size: int = 8) -> Frame:
+    """``frame`` as the network sees it without augmentation: image ``[H, W, 3]``, depth and
+    K brought to the training size ``output_size(config)`` by the resize + centre crop of
+    :func:`frame_example` with ``rng=None`` (so a 640x480 7-Scenes frame meets a 320x240 net
+    at the scale it was trained at); SfM pixels move with it (those left outside are dropped).
+    A frame already at that size comes back unchanged (the same object). Evaluation and the
+    diagnosis see every test frame through this, as training sees its frames."""
+    size = output_size(config, patch_size)
+    if (frame.image.shape[1], frame.image.shape[0]) == size:
+        return frame
+    depth = frame.depth if frame.depth is not None else np.zeros(frame.image.shape[:2], np.float32)
+    image, depth, K, pose = augment_frame(
+        frame.image, depth, frame.K, frame.cam_to_world, size, config, None
+    )
+    pixels, points = frame.sparse_pixels, frame.sparse_points
+    if pixels is not None and points is not None:
+        pixels = warp_pixels(pixels, frame.K, frame.cam_to_world, K, pose)
+        inside = np.all((pixels >= 0) & (pixels < np.asarray(size, np.float32)), axis=1)
+        pixels, points = pixels[inside], points[inside]
+    return dataclasses.replace(
+        frame,
+        image=image,
+        K=K,
+        cam_to_world=pose,
+        depth=depth if frame.depth is not None else None,
+        sparse_pixels=pixels,
+        sparse_points=points,
     )
 
 
