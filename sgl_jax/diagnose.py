@@ -16,8 +16,9 @@ chosen pixel (``keypoint_px``), to its nearest pixel (``nearest_px``) and, with 
 median distance of y to the nearest ground-truth point of its patch (``coord_error_cm``).
 :func:`pixel_choice` measures where the chosen pixel lies against the point's projection, next
 to the centre pixel, a soft-argmax and the nearest pixel; :func:`kept_point_curve` how good the
-points are that each alpha keeps. Host-side NumPy/OpenCV around one jitted network call per
-frame.
+points are that each alpha keeps. Every frame is first brought to the training size
+(``pipeline.network_frame``), as evaluation does. Host-side NumPy/OpenCV around one jitted
+network call per frame.
 """
 
 from __future__ import annotations
@@ -59,8 +60,9 @@ def _pose_errors(points3d, points2d, mask, frame, config: Config) -> tuple[float
 def diagnose_frame(params: SGLParams, frame: Any, config: Config, alpha: float) -> dict:
     """The three poses and the per-patch medians of one frame (see the module docstring).
 
-    ``frame``: a ``data.Frame``; its image (and depth) are cropped at the bottom/right to whole
-    8x8 patches, as evaluation does (K unchanged).
+    ``frame``: a ``data.Frame`` at the network's size (:func:`diagnose_frames` passes each
+    through ``pipeline.network_frame``); its image (and depth) are cropped at the bottom/right
+    to whole 8x8 patches, as evaluation does (K unchanged).
     """
     patch = params.config.patch_size
     height = frame.image.shape[0] // patch * patch
