@@ -5,9 +5,9 @@ size (``pipeline.network_frame``: the net sees test frames at the scale it was t
 packs them into fixed-size batches (the last one padded with blank images and masked, so the
 jitted call compiles once); each batch is one jitted call: the network forward
 (``model.apply``), keypoint selection (``keypoints.select_alphas``: every image of the batch
-at every alpha at once) and PnP+RANSAC (``pnp.solve_pnp_ransac``: one host callback that solves every image and alpha
-of the batch on ``EvalConfig.pnp_workers`` threads). Errors and summaries come from
-:mod:`sgl_jax.metrics`.
+at every alpha at once) and PnP+RANSAC (``pnp.solve_pnp_ransac``: one host callback that
+solves every image and alpha of the batch on ``EvalConfig.pnp_workers`` threads). Errors and
+summaries come from :mod:`sgl_jax.metrics`.
 
 Public API (``bin/eval`` and the end of ``bin/train`` call these)::
 
