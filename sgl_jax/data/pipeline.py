@@ -11,6 +11,9 @@ Batch keys: image [B, H, W, 3] uint8, K [B, 3, 3] float32, cam_to_world [B, 4, 4
 coords [B, h, w, 64, 3] float32, valid [B, h, w, 64] bool, has_depth [B] bool, index [B]
 int32. Frames without dense depth (Cambridge) get their SfM points as sparse targets in
 ``coords``/``valid`` (has_depth False); frames with neither have no valid target.
+
+``network_frame(frame, config)`` is a frame as the network sees it without augmentation (the
+training size); evaluation and the diagnosis take test frames through it.
 """
 
 from __future__ import annotations
