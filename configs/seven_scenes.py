@@ -28,7 +28,8 @@ def get_config(preset: str = "paper") -> Config:
         # slow one, DSAC*'s geometric augmentation kept (real test views are new viewpoints)
         # plus strong photometric jitter. Like the synthetic preset it trains on 16 random
         # 80x64 windows of 16 frames a step with the centre coordinate target; 28,000 steps
-        # (about 46 min of training on 2 quiet cores at 10.2 steps/s). Measured at the
+        # (2662 s of training on 2 quiet AMD EPYC cores, 10.5 steps/s: `bin/train` from a
+        # fresh clone, install included, took 45 min 20 s). Measured at the
         # training size (session 11; before, test frames met the net at their 640x480):
         # 7.1 cm / 1.85 deg at alpha 0.2 against 8.8 cm after 12,000 steps; alpha 0 to 0.2
         # are alike (7.0-7.1 cm), 0.6 gives 10.7 cm and 0.9 fails on 49 of 100 frames (with

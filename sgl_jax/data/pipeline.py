@@ -109,6 +109,23 @@ class CachedFrames:
         return frame
 
 
+def _camera_change(
+    frame: Frame, config: DataConfig, rng: np.random.Generator | None, patch_size: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(image, depth [0 where none], K, cam_to_world) of ``frame`` at the training size, with
+    ``rng``'s augmentation (``rng=None``: the plain resize + centre crop)."""
+    depth = frame.depth if frame.depth is not None else np.zeros(frame.image.shape[:2], np.float32)
+    return augment_frame(
+        frame.image,
+        depth,
+        frame.K,
+        frame.cam_to_world,
+        output_size(config, patch_size),
+        config,
+        rng,
+    )
+
+
 def frame_example(
     frame: Frame,
     config: DataConfig,
@@ -120,12 +137,7 @@ def frame_example(
     ``rng=None``: no augmentation, only the resize/crop to the configured size; with an rng
     and ``config.crop_width`` set, the example is a random training crop of that size.
     """
-    size = (frame.image.shape[1], frame.image.shape[0])
-    depth = frame.depth if frame.depth is not None else np.zeros(size[::-1], np.float32)
-    out_size = output_size(config, patch_size)
-    image, depth, K, pose = augment_frame(
-        frame.image, depth, frame.K, frame.cam_to_world, out_size, config, rng
-    )
+    image, depth, K, pose = _camera_change(frame, config, rng, patch_size)
     if frame.depth is None and frame.sparse_points is not None and len(frame.sparse_points):
         # SfM observations are moved with the camera change and splatted afterwards: a nearest
         # warp of their splatted depth map would drop most of them whenever it shrinks.
@@ -152,10 +164,7 @@ def network_frame(frame: Frame, config: DataConfig, patch_size: int = 8) -> Fram
     size = output_size(config, patch_size)
     if (frame.image.shape[1], frame.image.shape[0]) == size:
         return frame
-    depth = frame.depth if frame.depth is not None else np.zeros(frame.image.shape[:2], np.float32)
-    image, depth, K, pose = augment_frame(
-        frame.image, depth, frame.K, frame.cam_to_world, size, config, None
-    )
+    image, depth, K, pose = _camera_change(frame, config, None, patch_size)
     pixels, points = frame.sparse_pixels, frame.sparse_points
     if pixels is not None and points is not None:
         pixels = warp_pixels(pixels, frame.K, frame.cam_to_world, K, pose)
