@@ -1,7 +1,8 @@
 """Per-layer conv timings: XLA's own gradients vs ``sgl_jax.conv_ops``'s rewrites vs PyTorch.
 
 ``python -m benchmarks.conv_layers [--repeats N] [--json FILE]`` times, for each convolution
-shape of the paper net at 240x320 (batch 1) and the CPU-preset net at 120x160 (batch 4), one
+shape of the paper net at 240x320 (batch 1) and the CPU-preset net at 120x160 (batch 4) and
+on its training crops (16 x 64x80), one
 jitted forward + backward (input and weight gradients of ``sum(relu(conv(x, w))^2)``) three
 ways, alternately in one process: ``lax`` (``jax.lax.conv_general_dilated`` and the gradients
 XLA derives), ``sgl_jax`` (``conv_ops.conv_general_dilated``, what ``nn.Conv`` calls in the
@@ -46,6 +47,14 @@ LAYERS = [
     ("cpu", 4, 30, 40, 32, 64, 3, 2),
     ("cpu", 4, 15, 20, 64, 128, 3, 1),
     ("cpu", 4, 15, 20, 128, 128, 3, 1),
+    # The CPU presets' own stage-1 batches since session 8: 16 training crops of 64x80.
+    ("cpu", 16, 64, 80, 3, 8, 3, 1),
+    ("cpu", 16, 64, 80, 8, 16, 3, 2),
+    ("cpu", 16, 32, 40, 16, 32, 3, 2),
+    ("cpu", 16, 16, 20, 32, 64, 3, 2),
+    ("cpu", 16, 8, 10, 64, 64, 3, 1),
+    ("cpu", 16, 8, 10, 64, 128, 3, 1),
+    ("cpu", 16, 8, 10, 128, 128, 3, 1),
 ]
 SMOKE_LAYERS = [("cpu", 1, 16, 24, 3, 8, 3, 1), ("cpu", 1, 16, 24, 8, 16, 3, 2)]
 

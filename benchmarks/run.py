@@ -55,10 +55,12 @@ def plan(smoke: bool):
             crop = (preset.data.crop_height, preset.data.crop_width)
             size = crop if crop[0] else (preset.data.image_height, preset.data.image_width)
             train.append(Shape("cpu", *size, preset.train.batch_size))
+        # The whole-frame batches the CPU presets trained on until session 8 (issue 14's table).
+        train += [Shape("cpu", 240, 320, 2), Shape("cpu", 120, 160, 4)]
         predict = Shape("paper", 480, 640)
         rss = Shape("paper", 480, 640)
     entries = [(f"forward/{s.tag}", partial(cases.run_forward, shape=s)) for s in fwd]
-    for s in train:
+    for s in dict.fromkeys(train):  # both CPU presets train on the same crops: time them once
         entries.append((f"train/{s.tag}", partial(cases.run_train, shape=s)))
     stage2 = cases.stage2_shape(smoke)
     entries.append((f"train_stage2/{stage2.tag}", partial(cases.run_train_stage2, shape=stage2)))

@@ -19,6 +19,10 @@ import jax.numpy as jnp
 
 _NHWC = ("NHWC", "HWIO", "NHWC")
 _STRIDE2_MAX_INPUT_CHANNELS = 128  # space-to-depth gradients only below this (measured)
+# ... and only from this many input pixels per image: on the CPU presets' 16 x 64x80 crops
+# XLA's own gradients were faster at 32x40 and 16x20 (1280 and 320 px), the space-to-depth
+# ones at 64x80 (5120 px) and at the 60x80 of whole 160x120 frames (docs/PERFORMANCE.md).
+_STRIDE2_MIN_INPUT_PIXELS = 2500
 
 
 def _nhwc_dimensions(lhs_shape, rhs_shape):
@@ -135,7 +139,8 @@ def conv_general_dilated(
     Where :func:`conv_gradient_rewrites` (default: the CPU backend), plain NHWC convs with
     a kernel larger than 1x1 go through
     ``conv_stride1`` (stride 1) or ``stride2_conv`` (3x3, stride 2, pad 1, even height and
-    width, fewer than 128 input channels: from 128 on XLA's own gradients were as fast).
+    width, fewer than 128 input channels, at least 2500 pixels per image: from 128 channels
+    on, and on smaller images, XLA's own gradients were as fast or faster).
     Same values as ``lax.conv_general_dilated``.
     """
     strides = tuple(window_strides)
@@ -152,8 +157,9 @@ def conv_general_dilated(
         return conv_stride1(lhs, rhs, padding)
     even = lhs.shape[1] % 2 == 0 and lhs.shape[2] % 2 == 0
     narrow = rhs.shape[2] < _STRIDE2_MAX_INPUT_CHANNELS
+    large = lhs.shape[1] * lhs.shape[2] >= _STRIDE2_MIN_INPUT_PIXELS
     stride2 = strides == (2, 2) and rhs.shape[:2] == (3, 3) and padding == ((1, 1),) * 2
-    if plain and stride2 and even and narrow:
+    if plain and stride2 and even and narrow and large:
         return stride2_conv(lhs, rhs)
     return jax.lax.conv_general_dilated(
         lhs,

@@ -35,11 +35,13 @@ def test_stride2_conv_matches_lax_in_value_and_gradients(shape):
         np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
 
 
-def test_odd_and_one_by_one_convs_stay_on_lax():
-    x = jnp.ones((1, 7, 8, 2))
-    for w, strides, padding in (
-        (jnp.ones((3, 3, 2, 4)), (2, 2), ((1, 1), (1, 1))),  # odd height
-        (jnp.ones((1, 1, 2, 4)), (1, 1), ((0, 0), (0, 0))),  # 1x1: XLA's dot is as fast
+def test_odd_small_and_one_by_one_convs_stay_on_lax():
+    for x, w, strides, padding in (
+        (jnp.ones((1, 7, 8, 2)), jnp.ones((3, 3, 2, 4)), (2, 2), ((1, 1), (1, 1))),  # odd height
+        # 1x1: XLA's dot is as fast
+        (jnp.ones((1, 7, 8, 2)), jnp.ones((1, 1, 2, 4)), (1, 1), ((0, 0), (0, 0))),
+        # stride 2 below 2500 input pixels: XLA's gradients are faster there
+        (jnp.ones((2, 32, 48, 2)), jnp.ones((3, 3, 2, 4)), (2, 2), ((1, 1), (1, 1))),
     ):
         dims = jax.lax.conv_dimension_numbers(x.shape, w.shape, ("NHWC", "HWIO", "NHWC"))
         ours = functools.partial(

@@ -157,13 +157,17 @@ def test_bad_image_shape(tiny_params):
         apply(tiny_params, jnp.zeros((1, 20, 16, 3), jnp.uint8))
 
 
-@pytest.mark.parametrize(("width", "expected"), [(0.125, 14), (1.0, 12)])
-def test_which_convs_take_the_gradient_rewrites(width, expected):
-    # Eight stride-1 3x3 convs, plus the stride-2 convs with < 128 input channels: all three
-    # per branch at width 0.125, the first two per branch in the paper net.
+@pytest.mark.parametrize(
+    ("width", "height", "image_width", "expected"),
+    [(0.125, 192, 256, 14), (1.0, 192, 256, 12), (0.125, 32, 48, 8), (1.0, 32, 48, 8)],
+)
+def test_which_convs_take_the_gradient_rewrites(width, height, image_width, expected):
+    # Eight stride-1 3x3 convs, plus the stride-2 convs with < 128 input channels and at least
+    # 2500 input pixels: at 192x256 all three per branch at width 0.125 and the first two per
+    # branch in the paper net (its third has 128 input channels); at 32x48 none.
     config = ModelConfig(width=width)
     params = jax.eval_shape(lambda: init_params(jax.random.PRNGKey(0), config))
-    images = jax.ShapeDtypeStruct((1, 32, 48, 3), jnp.float32)
+    images = jax.ShapeDtypeStruct((1, height, image_width, 3), jnp.float32)
     jaxpr = str(jax.make_jaxpr(apply)(params, images))
     assert jaxpr.count("custom_vjp_call") == expected
 
@@ -172,14 +176,16 @@ def test_conv_gradient_switch(monkeypatch):
     # SGL_CONV_GRADIENTS=off traces XLA's own gradients; the values and gradients agree.
     config = TINY_MODEL
     params = init_params(jax.random.PRNGKey(0), config)
-    images = jnp.asarray(np.random.default_rng(0).integers(0, 256, (1, 32, 48, 3)), jnp.float32)
+    # 64x64: the first stride-2 conv of each branch (4096 input pixels) takes the
+    # space-to-depth gradients, the smaller ones XLA's (conv_ops._STRIDE2_MIN_INPUT_PIXELS).
+    images = jnp.asarray(np.random.default_rng(0).integers(0, 256, (1, 64, 64, 3)), jnp.float32)
 
     def loss(variables):
         coords, conf = apply(params.replace(variables=variables), images)
         return jnp.sum(coords**2) + jnp.sum(conf)
 
     results = {}
-    for choice, rewrites in (("off", 0), ("on", 14), ("auto", 14)):
+    for choice, rewrites in (("off", 0), ("on", 10), ("auto", 10)):
         monkeypatch.setenv(conv_ops.CONV_GRADIENTS_ENV, choice)
         jax.clear_caches()  # the switch is read when a function is traced
         jaxpr = str(jax.make_jaxpr(loss)(params.variables))
