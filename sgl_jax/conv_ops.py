@@ -157,7 +157,10 @@ def conv_general_dilated(
         return conv_stride1(lhs, rhs, padding)
     even = lhs.shape[1] % 2 == 0 and lhs.shape[2] % 2 == 0
     narrow = rhs.shape[2] < _STRIDE2_MAX_INPUT_CHANNELS
-    large = lhs.shape[1] * lhs.shape[2] >= _STRIDE2_MIN_INPUT_PIXELS
+    # Symbolic sizes (jax.export of the forward): no gradient is traced, and the forward is
+    # XLA's direct conv either way.
+    symbolic = any(jax.export.is_symbolic_dim(d) for d in lhs.shape[1:3])
+    large = not symbolic and lhs.shape[1] * lhs.shape[2] >= _STRIDE2_MIN_INPUT_PIXELS
     stride2 = strides == (2, 2) and rhs.shape[:2] == (3, 3) and padding == ((1, 1),) * 2
     if plain and stride2 and even and narrow and large:
         return stride2_conv(lhs, rhs)
