@@ -40,7 +40,11 @@ def get_config(preset: str = "paper") -> Config:
             config,
             model=ModelConfig(width=0.25, spatial_layers=4),
             selection=SelectionConfig(alpha=0.2),
-            loss=LossConfig(coord_target="centre"),
+            # The synthetic preset's reprojection term (0.03 per px at the centre pixel): on
+            # redkitchen-dev 7.1 / 6.6 / 6.4 cm, 1.85 / 1.78 / 1.67 deg (seeds 0 / 1 / 2
+            # without it) -> 5.2 cm / 1.24 deg, 48 % within 5 cm / 5 deg (one seed,
+            # docs/ACCURACY.md session 12).
+            loss=LossConfig(coord_target="centre", depth_repro_weight=0.03),
             data=dataclasses.replace(
                 config.data,
                 image_height=240,
