@@ -30,8 +30,9 @@ def get_config(preset: str = "cpu") -> Config:
         # job went 6.2 / 5.9 / 6.2 -> 5.7 / 4.5 / 5.9 cm (seeds 0 / 1 / 2, docs/ACCURACY.md
         # session 9). Each point also pays 0.03 x its reprojection error (px) at that pixel:
         # training-frame keypoint error 1.86 / 1.98 / 1.87 -> 1.50 / 1.57 / 1.57 px and the
-        # main job 4.8 / 3.6 / 4.9 -> 4.3 / 3.5 / 5.0 cm, 53 / 67 / 50 -> 63 / 80 / 50 % within
-        # 5 cm / 5 deg over seeds 0 / 1 / 2 (docs/ACCURACY.md session 12).
+        # main job 4.8 / 3.6 / 4.9 -> 4.3 / 3.5 / 5.0 cm over seeds 0 / 1 / 2, and 4.7 / 3.9 /
+        # 5.6 cm at the stride-2 gradient rule's float rounding (seed noise: docs/ACCURACY.md
+        # session 12).
         loss=LossConfig(coord_target="centre", depth_repro_weight=0.03),
         # Photometric augmentation only, and a strong one: the test sequence's lamp combination
         # is in no training sequence (jitter 0.3 brought the test points' median error from 7.5
