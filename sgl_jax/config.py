@@ -124,6 +124,11 @@ class LossConfig:
     # Frames with depth add this x their reprojection loss (px) to the coordinate loss (m), so
     # the points are also fitted in the image-space units PnP scores (0: the 3D loss alone).
     depth_repro_weight: float = 0.0
+    # DSAC*'s hand-over towards the reprojection loss, as a ramp: a number makes that weight
+    # go linearly from depth_repro_weight to this between the two fractions of stage 1 in
+    # depth_repro_ramp (losses.depth_repro_weight_at); None keeps it constant.
+    depth_repro_weight_late: float | None = None
+    depth_repro_ramp: tuple = (0.5, 0.75)
     metric_inlier_px: float = 10.0  # logged fraction of patches reprojecting within this
     pose_huber_px: float = 3.0  # Huber threshold of the differentiable pose refinement
     pose_damping: float = 1e-4  # LM damping lambda * diag(H) of the pose refinement
@@ -136,6 +141,11 @@ class LossConfig:
     # steps it gave 14.9 cm against 1.0's failure to pull the points in (docs/ACCURACY.md).
     sparse_weight: float = 100.0
     sparse_switch_m: float = 0.0  # > 0: DSAC*'s rule, reprojection once within this of it
+
+    def __post_init__(self) -> None:
+        start, end = self.depth_repro_ramp
+        if not 0.0 <= start <= end <= 1.0:
+            raise ValueError(f"depth_repro_ramp must be 0 <= start <= end <= 1, got {start, end}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -290,6 +300,18 @@ def _parse_value(text: str, current: Any) -> Any:
     return text
 
 
+def _parse_optional(text: str, current: Any, annotation: str) -> Any:
+    """:func:`_parse_value`, where a field annotated ``float | None`` (or ``int | None``)
+    also takes "none", and parses as its number type while it holds None."""
+    optional = annotation.replace(" ", "").endswith("|None")
+    if optional and text.lower() == "none":
+        return None
+    if optional and current is None:
+        number = {"float": float, "int": int}.get(annotation.split("|")[0].strip())
+        return number(text) if number else text
+    return _parse_value(text, current)
+
+
 def override(config: Any, assignments: list[str] | tuple[str, ...]) -> Any:
     """Returns ``config`` with dotted ``key=value`` assignments applied.
 
@@ -312,7 +334,8 @@ def _set_path(node: Any, path: list[str], text: str, full_key: str) -> Any:
     if len(path) == 1:
         if dataclasses.is_dataclass(current):
             raise KeyError(f"{full_key!r} is a section; set one of its fields")
-        value = _parse_value(text, current)
+        annotation = str(next(f.type for f in dataclasses.fields(node) if f.name == path[0]))
+        value = _parse_optional(text, current, annotation)
     else:
         if not dataclasses.is_dataclass(current):
             raise KeyError(f"{full_key!r}: {path[0]!r} is not a section")

@@ -300,7 +300,25 @@ def confidence_loss(
     return _confidence_terms(conf, errors, config)
 
 
-def _stage1_image(coords, conf, coords_gt, valid, K, cam_to_world, has_depth, config):
+def depth_repro_weight_at(config: LossConfig, step: Array | int, stage1_steps: int) -> Array:
+    """The weight [] of the reprojection term of frames with depth at global ``step``:
+    ``depth_repro_weight``, then (with ``depth_repro_weight_late``) a linear ramp to that
+    between the fractions ``depth_repro_ramp`` of ``stage1_steps``, held after it (stage 2)."""
+    early = jnp.float32(config.depth_repro_weight)
+    if config.depth_repro_weight_late is None:
+        return early
+    start, end = (fraction * stage1_steps for fraction in config.depth_repro_ramp)
+    step = jnp.asarray(step, jnp.float32)
+    if end > start:
+        progress = jnp.clip((step - start) / (end - start), 0.0, 1.0)
+    else:  # a switch at start
+        progress = (step >= start).astype(jnp.float32)
+    return early + (config.depth_repro_weight_late - early) * progress
+
+
+def _stage1_image(
+    coords, conf, coords_gt, valid, K, cam_to_world, has_depth, config, depth_repro_weight
+):
     anchor = anchor_channels(config.coord_target, conf)
     coord_loss, coord_err, has_target = _coordinate_terms(coords, coords_gt, valid, config, anchor)
     repro_loss, errors, nearest, repro_ok, repro_patch = _reprojection_terms(
@@ -314,7 +332,7 @@ def _stage1_image(coords, conf, coords_gt, valid, K, cam_to_world, has_depth, co
         depth_free_loss, _, _ = sparse_coordinate_terms(
             coords, coords_gt, valid, repro_patch, config
         )
-    depth_loss = coord_loss + config.depth_repro_weight * repro_loss
+    depth_loss = coord_loss + depth_repro_weight * repro_loss
     scene_loss = jnp.where(use_depth, depth_loss, depth_free_loss)
     return {
         "loss": scene_loss + config.confidence_weight * conf_loss,
@@ -352,12 +370,17 @@ def _pixel_point_terms(points, coords_gt, valid, K, cam_to_world, config: LossCo
     return coord_loss, jnp.mean(repro_pixel), depth_free, own_pixel_err
 
 
-def _stage1_pixel_image(points, conf, coords_gt, valid, K, cam_to_world, has_depth, config):
+def _stage1_pixel_image(
+    points, conf, coords_gt, valid, K, cam_to_world, has_depth, config, depth_repro_weight
+):
     """:func:`_stage1_image` for pixel points ``[h, w, 64, 3]``: the metrics are those of the
-    point at Fine_uv, the losses cover every pixel's point."""
+    point at Fine_uv, the losses cover every pixel's point (without the depth frames'
+    reprojection term: each pixel's point has its own pixel already)."""
     choice = jnp.argmax(jax.lax.stop_gradient(conf), axis=-1)
     chosen = jnp.take_along_axis(points, choice[..., None, None], axis=-2)[..., 0, :]
-    terms = _stage1_image(chosen, conf, coords_gt, valid, K, cam_to_world, has_depth, config)
+    terms = _stage1_image(
+        chosen, conf, coords_gt, valid, K, cam_to_world, has_depth, config, depth_repro_weight
+    )
     coord_loss, repro_loss, depth_free, own_pixel_err = _pixel_point_terms(
         points, coords_gt, valid, K, cam_to_world, config
     )
@@ -373,7 +396,10 @@ def _stage1_pixel_image(points, conf, coords_gt, valid, K, cam_to_world, has_dep
 
 
 def stage1_loss(
-    pred: Any, batch: Mapping[str, Array], config: LossConfig = DEFAULT_CONFIG
+    pred: Any,
+    batch: Mapping[str, Array],
+    config: LossConfig = DEFAULT_CONFIG,
+    depth_repro_weight: Array | float | None = None,
 ) -> tuple[Array, dict[str, Array]]:
     """The stage-1 training loss and logging metrics of a batch.
 
@@ -385,9 +411,13 @@ def stage1_loss(
         batch: the pipeline's dict; uses "K" [B, 3, 3], "cam_to_world" [B, 4, 4],
             "coords" [B, h, w, 64, 3], "valid" [B, h, w, 64], "has_depth" [B] bool.
         config: the LossConfig.
+        depth_repro_weight: the weight [] of the reprojection term of frames with depth (a
+            traced value works: training passes :func:`depth_repro_weight_at` of its step);
+            None: ``config.depth_repro_weight``.
     Returns:
-        (loss [], metrics): per image the coordinate loss where it has depth (and
-        config.use_depth), else the reprojection loss, plus confidence_weight x the confidence
+        (loss [], metrics): per image the coordinate loss (+ depth_repro_weight x the
+        reprojection loss) where it has depth (and config.use_depth), else the reprojection
+        loss, plus confidence_weight x the confidence
         loss; mean over images. Metrics (scalars): loss, coord_loss / repro_loss (means over
         the images that use them), conf_loss, coord_err_cm_mean / coord_err_cm_median (over
         patches with a depth target), repro_inlier_frac (patches whose point reprojects within
@@ -411,7 +441,10 @@ def stage1_loss(
     chex.assert_shape(batch["K"], (coords.shape[0], 3, 3))
     chex.assert_shape(batch["cam_to_world"], (coords.shape[0], 4, 4))
     dtype = coords.dtype
-    terms = jax.vmap(lambda *a: image_terms(*a, config))(
+    if depth_repro_weight is None:
+        depth_repro_weight = config.depth_repro_weight
+    depth_repro_weight = jnp.asarray(depth_repro_weight, dtype)
+    terms = jax.vmap(lambda *a: image_terms(*a, config, depth_repro_weight))(
         coords,
         conf,
         jnp.asarray(batch["coords"], dtype),

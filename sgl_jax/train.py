@@ -196,9 +196,13 @@ def start_stage(
     return state.replace(opt_state=opt_state, tx=tx, schedule=_global_schedule(config, stage))
 
 
-def _stage1_loss(variables: dict, params: model.SGLParams, batch: dict, config: Config):
+def _stage1_loss(
+    variables: dict, params: model.SGLParams, batch: dict, config: Config, step: jax.Array
+):
     pred = model.apply_pixel_points(params.replace(variables=variables), batch["image"])
-    return losses.stage1_loss(pred, batch, config.loss)
+    weight = losses.depth_repro_weight_at(config.loss, step, config.train.stage1_steps)
+    loss, metrics = losses.stage1_loss(pred, batch, config.loss, weight)
+    return loss, {**metrics, "depth_repro_weight": weight}
 
 
 @functools.partial(jax.jit, static_argnames=("config",), donate_argnames=("state",))
@@ -213,7 +217,9 @@ def train_step_stage1(
     it runs data parallel. ``state`` is donated.
     """
     grad_fn = jax.value_and_grad(_stage1_loss, has_aux=True)
-    (loss, metrics), grads = grad_fn(state.params.variables, state.params, batch, config)
+    (loss, metrics), grads = grad_fn(
+        state.params.variables, state.params, batch, config, state.step
+    )
     state, update_metrics = state.apply_gradients(grads)
     return state, {**metrics, "loss": loss, **update_metrics}
 
@@ -277,7 +283,7 @@ def _callback_initial_poses(points, kps, K, config: Config) -> InitialPoses:
     return InitialPoses(result.R, result.t, result.inlier_mask, result.success)
 
 
-def _stage2_loss(variables, params, batch, init, config: Config):
+def _stage2_loss(variables, params, batch, init, config: Config, step: jax.Array):
     """L_all over the bundles of the batch + the stage-1 regulariser on all bundle images."""
     B, n = batch["image"].shape[:2]
     all_points, conf = model.apply_pixel_points(
@@ -323,7 +329,8 @@ def _stage2_loss(variables, params, batch, init, config: Config):
         posed,
     )
     flat = {k: batch[k].reshape(B * n, *batch[k].shape[2:]) for k in _STAGE1_KEYS}
-    reg, reg_metrics = losses.stage1_loss((all_points, conf), flat, config.loss)
+    weight = losses.depth_repro_weight_at(config.loss, step, config.train.stage1_steps)
+    reg, reg_metrics = losses.stage1_loss((all_points, conf), flat, config.loss, weight)
     loss = jnp.mean(l_all) + config.train.stage2_regularizer_weight * reg
     metrics = {k: jnp.mean(v) for k, v in ba_metrics.items()}
     metrics.update(
@@ -345,7 +352,9 @@ def stage2_update(
     """Part (c): loss, gradients and update of one stage-2 step; ``init`` from the host RANSAC
     (``None``: RANSAC runs inside through ``jax.pure_callback``). ``state`` is donated."""
     grad_fn = jax.value_and_grad(_stage2_loss, has_aux=True)
-    (loss, metrics), grads = grad_fn(state.params.variables, state.params, batch, init, config)
+    (loss, metrics), grads = grad_fn(
+        state.params.variables, state.params, batch, init, config, state.step
+    )
     state, update_metrics = state.apply_gradients(grads)
     return state, {**metrics, "loss": loss, **update_metrics}
 

@@ -31,10 +31,17 @@ def test_override_parses_by_type_and_rejects_unknown_keys():
         cfg.override(config, ["model.width"])
     with pytest.raises(ValueError, match="boolean"):
         cfg.override(config, ["pnp.refine=maybe"])
+    # An optional number: parsed as a float while it holds None, "none" resets it.
+    ramped = cfg.override(config, ["loss.depth_repro_weight_late=0.3"])
+    assert ramped.loss.depth_repro_weight_late == 0.3
+    assert cfg.override(ramped, ["loss.depth_repro_weight_late=none"]) == config
 
 
 def test_json_round_trip(tmp_path):
-    config = cfg.override(cfg.load_preset("synthetic", "cpu"), ["model.spatial_block=transformer"])
+    config = cfg.override(
+        cfg.load_preset("synthetic", "cpu"),
+        ["model.spatial_block=transformer", "loss.depth_repro_ramp=0.4,0.6"],
+    )
     cfg.save_json(config, tmp_path / "config.json")
     assert cfg.load_json(cfg.Config, tmp_path / "config.json") == config
 

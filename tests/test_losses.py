@@ -314,6 +314,27 @@ def test_stage1_loss_combines_per_image_terms_and_metrics():
     both = dataclasses.replace(CFG, depth_repro_weight=0.03)
     loss_both, _ = stage1_loss(pred, batch, both)
     np.testing.assert_allclose(loss_both, expected + 0.5 * 0.03 * repro1_np, rtol=1e-4)
+    # A traced weight (the training ramp's) overrides the config's.
+    traced = jax.jit(lambda p, b, w: losses.stage1_loss(p, b, both, w)[0])(pred, batch, 0.2)
+    np.testing.assert_allclose(traced, expected + 0.5 * 0.2 * repro1_np, rtol=1e-4)
+
+
+def test_depth_repro_weight_ramp_matches_numpy_interpolation():
+    ramp = dataclasses.replace(
+        CFG, depth_repro_weight=0.03, depth_repro_weight_late=0.3, depth_repro_ramp=(0.5, 0.75)
+    )
+    steps = np.array([0, 100, 2999, 3000, 3001, 3600, 4499, 4500, 6000, 6030])
+    weight_at = jax.jit(jax.vmap(lambda s: losses.depth_repro_weight_at(ramp, s, 6000)))
+    expected = np.interp(steps, [3000, 4500], [0.03, 0.3])
+    np.testing.assert_allclose(weight_at(jnp.asarray(steps)), expected, rtol=1e-6)
+    constant = dataclasses.replace(ramp, depth_repro_weight_late=None)
+    assert float(losses.depth_repro_weight_at(constant, 5000, 6000)) == pytest.approx(0.03)
+    jump = dataclasses.replace(ramp, depth_repro_ramp=(0.5, 0.5))  # a switch, DSAC*'s form
+    assert [float(losses.depth_repro_weight_at(jump, s, 6000)) for s in (2999, 3000)] == (
+        pytest.approx([0.03, 0.3])
+    )
+    with pytest.raises(ValueError, match="depth_repro_ramp"):
+        dataclasses.replace(ramp, depth_repro_ramp=(0.8, 0.5))
 
 
 def test_stage1_gradient_is_finite():

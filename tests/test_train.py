@@ -109,16 +109,30 @@ def _state(config: Config, frames) -> train.TrainState:
 @pytest.mark.slow
 def test_stage1_steps_lower_the_loss(tiny):
     scene, config, _ = tiny
+    # The reprojection weight ramps up over steps 2-6 (small: the loss must still fall).
+    stage1 = 16
+    config = dataclasses.replace(
+        config,
+        loss=dataclasses.replace(
+            config.loss,
+            depth_repro_weight=0.0,
+            depth_repro_weight_late=0.002,
+            depth_repro_ramp=(0.125, 0.375),
+        ),
+        train=dataclasses.replace(config.train, stage1_steps=stage1),
+    )
     frames = scene.split("train")
     batch = pipeline.make_batch(frames, config.data, 2, seed=0, step=0)
     state = _state(config, frames)
-    losses = []
+    losses, weights = [], []
     for _step in range(8):
         state, metrics = train.train_step_stage1(state, batch, config)
         losses.append(float(metrics["loss"]))
+        weights.append(float(metrics["depth_repro_weight"]))
     assert np.all(np.isfinite(losses))
     assert losses[-1] < 0.8 * losses[0], losses
     assert int(state.step) == 8
+    np.testing.assert_allclose(weights, np.interp(np.arange(8), [2, 6], [0.0, 0.002]), atol=1e-9)
 
 
 @pytest.mark.slow
