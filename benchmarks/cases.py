@@ -525,23 +525,30 @@ def pnp_problem(n: int, outlier_fraction: float, seed: int = 0):
 
 
 def run_pnp(ctx: Context, outlier_fraction: float) -> list[dict]:
+    """The default solve (RANSAC, LM over the inliers, the annealed LM passes of
+    ``PnPConfig.refine_shrink``) timed alternately with the same problem solved with one LM
+    pass and with none, so the refinement's share of the cost is measured in the same run."""
     from sgl_jax import pnp
     from sgl_jax.config import PnPConfig
 
     n = 300 if ctx.smoke else 4800
     points3d, points2d, mask, K = pnp_problem(n, outlier_fraction)
-    config = PnPConfig()
-    fn = lambda: pnp.solve_pnp_ransac_host(points3d, points2d, mask, K, config)  # noqa: E731
-    times = time_alternating({"jax": fn}, ctx.repeats)
+    variants = {
+        "": PnPConfig(),
+        "/one_lm_pass": PnPConfig(refine_shrink=()),
+        "/no_refinement": PnPConfig(refine=False),
+    }
+    fns = {
+        suffix: functools.partial(pnp.solve_pnp_ransac_host, points3d, points2d, mask, K, config)
+        for suffix, config in variants.items()
+    }
+    times = time_alternating(fns, ctx.repeats)
+    name = f"pnp_ransac/{n}pts/{round(outlier_fraction * 100)}pct_outliers"
     return [
         result(
-            f"pnp_ransac/{n}pts/{round(outlier_fraction * 100)}pct_outliers",
-            ctx,
-            times["jax"],
-            None,
-            None,
-            unit="ms per frame (OpenCV on the host)",
+            name + suffix, ctx, times[suffix], None, None, unit="ms per frame (OpenCV on the host)"
         )
+        for suffix in variants
     ]
 
 

@@ -32,8 +32,14 @@ def get_config(preset: str = "cpu") -> Config:
         # training-frame keypoint error 1.86 / 1.98 / 1.87 -> 1.50 / 1.57 / 1.57 px and the
         # main job 4.8 / 3.6 / 4.9 -> 4.3 / 3.5 / 5.0 cm over seeds 0 / 1 / 2, and 4.7 / 3.9 /
         # 5.6 cm at the stride-2 gradient rule's float rounding (seed noise: docs/ACCURACY.md
-        # session 12).
-        loss=LossConfig(coord_target="centre", depth_repro_weight=0.03),
+        # session 12). From 50 % to 75 % of stage 1 that weight ramps to 1.0 (DSAC*'s hand-over
+        # to the reprojection loss once the points are close; a constant 0.1 had cost the early
+        # fit): 4.7 / 3.9 / 5.6 cm, 2.32 / 1.60 / 2.31 deg -> 4.2 / 3.3 / 4.4 cm, 1.84 / 1.44 /
+        # 2.08 deg over seeds 0 / 1 / 2, ahead of a late weight of 0.3 (4.5 / 3.3 / 4.7 cm,
+        # 2.05 / 1.45 / 2.03 deg; docs/ACCURACY.md session 13).
+        loss=LossConfig(
+            coord_target="centre", depth_repro_weight=0.03, depth_repro_weight_late=1.0
+        ),
         # Photometric augmentation only, and a strong one: the test sequence's lamp combination
         # is in no training sequence (jitter 0.3 brought the test points' median error from 7.5
         # to 6.8 cm), while the geometric part (scale/rotation) slowed convergence too much for
