@@ -106,6 +106,11 @@ class LossConfig:
     # the point: pixel gap 1.77 vs 2.68 px on the synthetic scene (docs/ACCURACY.md).
     sigma_px: float = 2.0
     confidence_weight: float = 1.0
+    # > 0: on frames with depth the confidence target also carries exp(-(d / this)^2), d (m)
+    # the point's distance to its 3D target, so that c_uv rates the point in 3D as well as
+    # where it lands (issue 11 point 4; docs/DESIGN.md "Confidence target"). 0: the paper's
+    # reading, the reprojection residual alone.
+    confidence_sigma_m: float = 0.0
     coord_clamp_m: float = 1.0  # robust clamp of the coordinate loss
     # Which pixel of its patch a point is trained to stand for: "nearest" (the nearest valid
     # target, anywhere in the patch), "centre" (channel 36, DSAC*'s patch-centre target) or

@@ -257,8 +257,18 @@ def sparse_coordinate_terms(
     return _sparse_mix(err, has_target, repro_per_patch, config), err, has_target
 
 
-def _confidence_terms(conf, errors, config: LossConfig):
+def _confidence_terms(conf, errors, config: LossConfig, point_err=None, point_known=None):
+    """BCE of ``conf [h, w, 64]`` against exp(-(r_k / sigma_px)^2), ``errors`` = r_k. With
+    ``confidence_sigma_m`` > 0 the target also carries exp(-(d / sigma_m)^2) of the point's
+    3D error d (m): ``point_err`` ``[h, w]`` (one per patch, broadcast over its pixels) or
+    ``[h, w, 64]``, used where ``point_known`` (same shape, bool)."""
     target = jnp.exp(-jnp.square(jax.lax.stop_gradient(errors) / config.sigma_px))
+    if config.confidence_sigma_m > 0:
+        agreement = jnp.exp(
+            -jnp.square(jax.lax.stop_gradient(point_err) / config.confidence_sigma_m)
+        )
+        agreement = jnp.where(point_known, agreement, 1.0)
+        target = target * (agreement[..., None] if agreement.ndim == 2 else agreement)
     eps = config.confidence_eps
     # Straight-through clip: the value is clipped for the logs, the gradient still reaches
     # conf at 0 (where the model's BReLU-1 sits) instead of being cut by the clip.
@@ -324,9 +334,9 @@ def _stage1_image(
     repro_loss, errors, nearest, repro_ok, repro_patch = _reprojection_terms(
         coords, K, cam_to_world, config, anchor
     )
-    conf_loss = _confidence_terms(conf, errors, config)
-    keypoint_err = _take_channel(errors, jnp.argmax(conf, axis=-1))
     use_depth = jnp.logical_and(has_depth, config.use_depth)
+    conf_loss = _confidence_terms(conf, errors, config, coord_err, has_target & use_depth)
+    keypoint_err = _take_channel(errors, jnp.argmax(conf, axis=-1))
     depth_free_loss = repro_loss
     if config.sparse_targets:  # frames without depth learn from their SfM points (issue 16)
         depth_free_loss, _, _ = sparse_coordinate_terms(
@@ -367,7 +377,7 @@ def _pixel_point_terms(points, coords_gt, valid, K, cam_to_world, config: LossCo
     depth_free = jnp.mean(repro_pixel)
     if config.sparse_targets:  # SfM observations are targets of the pixel they fall on
         depth_free = _sparse_mix(err, valid, repro_pixel, config)
-    return coord_loss, jnp.mean(repro_pixel), depth_free, own_pixel_err
+    return coord_loss, jnp.mean(repro_pixel), depth_free, own_pixel_err, err
 
 
 def _stage1_pixel_image(
@@ -381,10 +391,12 @@ def _stage1_pixel_image(
     terms = _stage1_image(
         chosen, conf, coords_gt, valid, K, cam_to_world, has_depth, config, depth_repro_weight
     )
-    coord_loss, repro_loss, depth_free, own_pixel_err = _pixel_point_terms(
+    coord_loss, repro_loss, depth_free, own_pixel_err, point_err = _pixel_point_terms(
         points, coords_gt, valid, K, cam_to_world, config
     )
-    conf_loss = _confidence_terms(conf, own_pixel_err, config)
+    conf_loss = _confidence_terms(
+        conf, own_pixel_err, config, point_err, valid & terms["use_depth"]
+    )
     scene_loss = jnp.where(terms["use_depth"], coord_loss, depth_free)
     return {
         **terms,
