@@ -118,7 +118,8 @@ def test_softmin_coordinate_loss_matches_numpy_and_spans_nearest_to_mean():
     np.testing.assert_allclose(hot, np.mean(mean), rtol=1e-4)
 
 
-def _numpy_reprojection_and_confidence(coords, conf, K, R, t, cfg):
+def _numpy_reprojection_and_confidence(coords, conf, K, R, t, cfg, point_factor=None):
+    """``point_factor [H, W]``: the confidence target's per-patch factor (1 where None)."""
     centres = pixel_centres_np()
     repro, bce, nearest_all, keypoint_all = [], [], np.zeros((H, W)), np.zeros((H, W))
     for v in range(H):
@@ -134,6 +135,8 @@ def _numpy_reprojection_and_confidence(coords, conf, K, R, t, cfg):
                 ray = np.linalg.inv(K) @ np.array([8 * u + 4.0, 8 * v + 4.0, 1.0])
                 repro.append(np.abs(x - ray / ray[2] * cfg.target_depth_m).sum())
             target = np.exp(-((r / cfg.sigma_px) ** 2))
+            if point_factor is not None:
+                target = target * point_factor[v, u]
             p_c = np.clip(conf[v, u], cfg.confidence_eps, 1 - cfg.confidence_eps)
             bce.append(np.mean(-(target * np.log(p_c) + (1 - target) * np.log(1 - p_c))))
     return np.mean(repro), np.mean(bce), (nearest_all, keypoint_all)
@@ -317,6 +320,32 @@ def test_stage1_loss_combines_per_image_terms_and_metrics():
     # A traced weight (the training ramp's) overrides the config's.
     traced = jax.jit(lambda p, b, w: losses.stage1_loss(p, b, both, w)[0])(pred, batch, 0.2)
     np.testing.assert_allclose(traced, expected + 0.5 * 0.2 * repro1_np, rtol=1e-4)
+
+
+def test_confidence_target_carries_the_points_3d_error_on_depth_frames():
+    rng = np.random.default_rng(12)
+    coords, conf, batch, (K, R, t) = loss_batch(rng)
+    cfg = dataclasses.replace(CFG, coord_target="centre", confidence_sigma_m=0.05)
+    batch["valid"][1, 0, 0] = False  # a patch without any target keeps the 2D-only target
+    pred = (jnp.float32(coords), jnp.float32(conf))
+    _, metrics = jax.jit(lambda p, b: stage1_loss(p, b, cfg))(pred, batch)
+    channel = _anchored_target_np(batch["coords"][1], batch["valid"][1], np.full((H, W), 36))
+    factor = np.ones((H, W))
+    for v, u in np.ndindex(H, W):
+        if channel[v, u] >= 0:
+            d = np.linalg.norm(coords[1, v, u] - batch["coords"][1, v, u, channel[v, u]])
+            factor[v, u] = np.exp(-((d / 0.05) ** 2))
+    assert factor[0, 0] == 1.0 and 0.0 < factor.min() < 0.5  # the factor is not trivial here
+    _, bce0, _ = _numpy_reprojection_and_confidence(coords[0], conf[0], K, R, t, cfg)  # no depth
+    _, bce1, _ = _numpy_reprojection_and_confidence(coords[1], conf[1], K, R, t, cfg, factor)
+    np.testing.assert_allclose(metrics["conf_loss"], 0.5 * (bce0 + bce1), rtol=1e-4)
+    # Off (the default), the same batch gives the 2D-only target on both images.
+    _, plain = jax.jit(
+        lambda p, b: stage1_loss(p, b, dataclasses.replace(cfg, confidence_sigma_m=0.0))
+    )(pred, batch)
+    _, bce1_plain, _ = _numpy_reprojection_and_confidence(coords[1], conf[1], K, R, t, cfg)
+    np.testing.assert_allclose(plain["conf_loss"], 0.5 * (bce0 + bce1_plain), rtol=1e-4)
+    assert abs(bce1 - bce1_plain) > 1e-3
 
 
 def test_depth_repro_weight_ramp_matches_numpy_interpolation():
@@ -527,32 +556,39 @@ def _pixel_points_np(points, conf, coords_gt, valid, K, R, t, has_depth, cfg):
     coord, repro, bce = [], [], []
     for v in range(H):
         for u in range(W):
-            r = np.zeros(64)
+            r, agreement = np.zeros(64), np.ones(64)
             for k in range(64):
                 p, x = project_np(K, R, t, points[v, u, k])
                 r[k] = np.linalg.norm(p - centres[v, u, k])
                 if valid[v, u, k]:
                     dist = np.linalg.norm(points[v, u, k] - coords_gt[v, u, k])
                     coord.append(_soft_clamp_np(dist, cfg.coord_clamp_m))
+                    if has_depth and cfg.confidence_sigma_m > 0:
+                        agreement[k] = np.exp(-((dist / cfg.confidence_sigma_m) ** 2))
                 if cfg.min_depth_m <= x[2] <= cfg.max_depth_m and r[k] < cfg.repro_clamp_px:
                     repro.append(_soft_clamp_np(r[k], cfg.repro_soft_clamp_px))
                 else:
                     ray = np.linalg.inv(K) @ np.array([*centres[v, u, k], 1.0])
                     repro.append(np.abs(x - ray / ray[2] * cfg.target_depth_m).sum())
-            target = np.exp(-((r / cfg.sigma_px) ** 2))
+            target = np.exp(-((r / cfg.sigma_px) ** 2)) * agreement
             p_c = np.clip(conf[v, u], cfg.confidence_eps, 1 - cfg.confidence_eps)
             bce.append(np.mean(-(target * np.log(p_c) + (1 - target) * np.log(1 - p_c))))
     scene = np.mean(coord) if has_depth else np.mean(repro)
     return scene + cfg.confidence_weight * np.mean(bce)
 
 
-def test_pixel_points_train_every_pixel_for_its_own_pixel_and_report_the_chosen_one():
+# 0.05 m: the confidence target also carries each pixel point's 3D error on the depth image.
+@pytest.mark.parametrize("confidence_sigma_m", [0.0, 0.05])
+def test_pixel_points_train_every_pixel_for_its_own_pixel_and_report_the_chosen_one(
+    confidence_sigma_m,
+):
     rng = np.random.default_rng(7)
     coords, conf, batch, (K, R, t) = loss_batch(rng)
     # Pixel points: each patch's point plus a per-pixel jitter, so the 64 points differ.
     points = coords[:, :, :, None, :] + rng.normal(scale=0.05, size=(2, H, W, 64, 3))
     pred = (jnp.float32(points), jnp.float32(conf))
-    loss, metrics = jax.jit(lambda p, b: stage1_loss(p, b, CFG))(pred, batch)
+    cfg = dataclasses.replace(CFG, confidence_sigma_m=confidence_sigma_m)
+    loss, metrics = jax.jit(lambda p, b: stage1_loss(p, b, cfg))(pred, batch)
     expected = np.mean(
         [
             _pixel_points_np(
@@ -564,7 +600,7 @@ def test_pixel_points_train_every_pixel_for_its_own_pixel_and_report_the_chosen_
                 R,
                 t,
                 batch["has_depth"][i],
-                CFG,
+                cfg,
             )
             for i in range(2)
         ]
