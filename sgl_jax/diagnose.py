@@ -178,7 +178,9 @@ def kept_point_curve(
     ground-truth pose (px, any frame) and their distance to the ground-truth scene coordinate
     of that pixel (cm, where the frame has depth there). Errors are pooled over the frames;
     returns one row per alpha: ``alpha``, ``kept_frac``, ``median_px``, ``median_cm``
-    (None without depth).
+    (None without depth) and ``change_px_interval`` / ``change_cm_interval``, the 90 %
+    frame-bootstrap interval of the change of the median from the first alpha's
+    (:func:`median_change_interval`).
     """
     alpha_array = jnp.asarray(np.asarray(alphas, np.float32))
     pooled_px: list[list[np.ndarray]] = [[] for _ in alphas]
@@ -217,6 +219,8 @@ def kept_point_curve(
             pooled_px[a].append(px[mask])
             if cm is not None:
                 pooled_cm[a].append(cm[mask])
+    change_cm = median_change_interval(pooled_cm) if pooled_cm[0] else [None] * len(alphas)
+    change_px = median_change_interval(pooled_px)
     rows = []
     for a, alpha in enumerate(alphas):
         cm_values = np.concatenate(pooled_cm[a]) if pooled_cm[a] else np.array([])
@@ -227,9 +231,46 @@ def kept_point_curve(
                 "kept_frac": float(kept[a] / max(total, 1)),
                 "median_px": float(np.median(np.concatenate(pooled_px[a]))),
                 "median_cm": float(np.median(cm_values)) if cm_values.size else None,
+                "change_px_interval": change_px[a],
+                "change_cm_interval": change_cm[a],
             }
         )
     return rows
+
+
+def median_change_interval(
+    per_frame: Sequence[Sequence[np.ndarray]],
+    *,
+    draws: int = 500,
+    level: float = 0.9,
+    seed: int = 0,
+) -> list[list[float] | None]:
+    """Frame-bootstrap interval of each row's pooled median minus row 0's.
+
+    ``per_frame[a][f]``: the values (1-D, NaN ignored) row ``a`` pools from frame ``f``, the
+    same frames in every row. Frames are drawn with replacement (``draws`` times, seeded) and
+    every row's pooled median taken over the same draw, so the interval is of the paired
+    change: an interval that holds 0 is a change the test frames do not resolve. Returns
+    ``[low, high]`` at ``level`` per row (None where a draw left the row empty).
+    """
+    frames = len(per_frame[0])
+    cleaned = [[v[np.isfinite(v)] for v in row] for row in per_frame]
+    picks = np.random.default_rng(seed).integers(0, frames, size=(draws, frames))
+    changes = np.full((len(cleaned), draws), np.nan)
+    for d, pick in enumerate(picks):
+        medians = [np.concatenate([row[f] for f in pick]) for row in cleaned]
+        if medians[0].size:
+            base = np.median(medians[0])
+            for a, values in enumerate(medians):
+                if values.size:
+                    changes[a, d] = np.median(values) - base
+    tail = 100.0 * (1.0 - level) / 2.0
+    return [
+        None
+        if np.isnan(row).any()
+        else [float(np.percentile(row, tail)), float(np.percentile(row, 100.0 - tail))]
+        for row in changes
+    ]
 
 
 @jax.jit
@@ -309,6 +350,27 @@ def pixel_choice(
     result = {key: float(np.median(np.concatenate(v))) for key, v in pooled.items()}
     result["argmax_is_centre_pixel"] = float(np.mean(np.concatenate(at_centre)))
     return result
+
+
+def format_kept_points(name: str, rows: Sequence[dict]) -> str:
+    """A short Markdown table of :func:`kept_point_curve`'s rows."""
+
+    def change(interval: list[float] | None) -> str:
+        return "-" if interval is None else f"{interval[0]:+.2f} .. {interval[1]:+.2f}"
+
+    lines = [
+        f"{name}: the kept patches' points at the confidence's pixel, against the truth "
+        f"(change from alpha {rows[0]['alpha']:g}: 90 % frame-bootstrap interval)",
+        "| alpha | kept % | median px | change px | median cm | change cm |",
+        "|---:|---:|---:|---:|---:|---:|",
+    ]
+    for row in rows:
+        cm = "-" if row["median_cm"] is None else f"{row['median_cm']:.2f}"
+        lines.append(
+            f"| {row['alpha']:g} | {100.0 * row['kept_frac']:.1f} | {row['median_px']:.2f} | "
+            f"{change(row['change_px_interval'])} | {cm} | {change(row['change_cm_interval'])} |"
+        )
+    return "\n".join(lines) + "\n"
 
 
 def format_diagnosis(name: str, split: str, diagnosis: dict) -> str:

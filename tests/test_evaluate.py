@@ -201,6 +201,29 @@ def test_frames_are_evaluated_at_the_training_size(params, frames):
     assert {r["kept"] for r in diagnosis["frames"]} == {3 * 4}  # every patch of 32x24
     (row,) = diagnose.kept_point_curve(params, frames, half, [0.0], progress=False)
     assert row["kept_frac"] == 1.0 and row["median_cm"] is not None
+    assert row["change_cm_interval"] == [0.0, 0.0]  # the first alpha against itself
+
+
+def test_median_change_interval_is_a_paired_frame_bootstrap():
+    rng = np.random.default_rng(0)
+    frames = [rng.normal(5.0, 1.0, size=50) for _ in range(20)]
+    lower = [v - 0.5 for v in frames]  # every frame's values 0.5 lower
+    noisy = [np.append(v[:25], np.nan) for v in frames]  # half the values of each, NaN ignored
+    rows = diagnose.median_change_interval([frames, lower, noisy], draws=200)
+    np.testing.assert_allclose(rows[0], [0.0, 0.0])
+    np.testing.assert_allclose(rows[1], [-0.5, -0.5], atol=1e-9)  # paired: no spread at all
+    low, high = rows[2]
+    assert low < 0.0 < high and high - low < 0.5  # a subsample of the same values
+    # By hand for one draw: NumPy's own resample and medians.
+    (one,) = np.random.default_rng(3).integers(0, 20, size=(1, 20))
+    expected = np.median(np.concatenate([noisy[f][:-1] for f in one])) - np.median(
+        np.concatenate([frames[f] for f in one])
+    )
+    single = diagnose.median_change_interval([frames, noisy], draws=1, seed=3)[1]
+    np.testing.assert_allclose(single, [expected, expected])
+    # A row some draw leaves empty has no interval.
+    empty = [np.array([])] * 19 + [np.array([1.0])]
+    assert diagnose.median_change_interval([frames, empty], draws=50)[1] is None
 
 
 def test_diagnosis_matches_numpy_and_true_points_give_the_true_pose(params, frames):
@@ -302,13 +325,22 @@ def test_bin_eval_end_to_end(workdir, data_root, tmp_path, capsys):
     for result in sweep["results"]:
         assert set(result["summary"]) == SUMMARY_KEYS
         assert len(result["frames"]) == TINY.test_frames
+    # The kept points' curve beside the sweep, as diagnose computes it (JSON and printout).
+    kept = sweep["kept_points"]
+    assert [r["alpha"] for r in kept] == pytest.approx([0.7, 0.8, 0.9])
+    assert kept[0]["change_px_interval"] == [0.0, 0.0]
+    assert [r["kept_frac"] for r in kept] == sorted((r["kept_frac"] for r in kept), reverse=True)
+    printed = capsys.readouterr().out
+    assert (
+        "| alpha | kept % |" in printed and f"| 0.8 | {100 * kept[1]['kept_frac']:.1f} |" in printed
+    )
     pngs = sorted(p.name for p in figure_dir.glob("*.png"))
     assert "tiny_alpha_sweep.png" in pngs and "tiny_trajectory.png" in pngs
     assert "tiny_errors.png" in pngs and sum("saliency" in p for p in pngs) == 3
     assert all((figure_dir / p).stat().st_size > 5_000 for p in pngs)
     table = (tmp_path / "table.md").read_text()
     assert table.count("| tiny |") == 3  # one row per alpha
-    assert "| tiny |" in capsys.readouterr().out
+    assert "| tiny |" in printed
 
     assert main(args + ["--alpha", "0.8", "--diagnose", "--diagnose-every", "2"]) == 0
     assert "perfect confidence" in capsys.readouterr().out

@@ -107,6 +107,10 @@ def evaluate_one(args, scene_name, workdir):
         alphas = evaluate.parse_sweep(args.alpha_sweep)
         output = evaluate.sweep_alpha(params, frames, alphas, config, **common)
         results = output["results"]
+        # "Confidence means reliability": what each alpha keeps, next to the poses it gives.
+        output["kept_points"] = diagnose.kept_point_curve(
+            params, frames, config, alphas, progress=not args.quiet
+        )
     else:
         output = evaluate.evaluate_scene(params, frames, config, alpha=args.alpha, **common)
         results = [output]
@@ -114,6 +118,8 @@ def evaluate_one(args, scene_name, workdir):
     path = Path(args.json) if args.json else default
     evaluate.write_json(output, path)
     print(f"{scene_name}: wrote {path}")
+    if args.alpha_sweep:
+        print(diagnose.format_kept_points(scene_name, output["kept_points"]), end="")
     evaluate.print_bad_frames(results[0], scene_name)
     if args.figures:
         figure_dir = Path(args.figures)
