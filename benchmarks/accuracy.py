@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> dict:
     from sgl_jax.cli import train as train_cli
 
     workdir = Path(args.workdir or Path("runs") / "acc" / args.name)
-    if workdir.exists() and not (args.reuse or args.no_train or args.resume):
+    if workdir.exists() and not (args.reuse or args.no_train or args.resume or args.kept_points):
         raise SystemExit(f"{workdir} exists; pick another --name or pass --reuse")
     scene = train_cli.prepare_scene(args.scene, args.data_root, progress=False)
     overrides = list(args.overrides)
@@ -77,6 +77,8 @@ def run(args: argparse.Namespace) -> dict:
         overrides=tuple(overrides),
     )
     train_cli.check_bad_frames(scene, config)
+    if args.kept_points:
+        return _kept_points_again(args, workdir, scene, overrides)
     if args.no_train:  # measure a finished run again (e.g. with other test-time settings)
         params, config = evaluate.load_run(workdir, overrides)
         train_s, rates = None, {}
@@ -188,6 +190,9 @@ def table() -> str:
         s1, test = r["stage1_end"], r["test"]
         best = min(r["sweep"], key=lambda x: _or_inf(x["median_translation_cm"]))
         kept = " / ".join(_fmt(k["median_cm"]) for k in r["kept_points"])
+        interval = r["kept_points"][-1].get("change_cm_interval")
+        if interval:  # the last alpha's change from the first, 90 % frame bootstrap
+            kept += f" (change {interval[0]:+.2f} .. {interval[1]:+.2f})"
         diag = r["diagnose"]["train"]
         lines.append(
             f"| {r['name']} | {r['steps'][0]}+{r['steps'][1]} | {_fmt(r['train_s'], '.0f')} | "
@@ -201,6 +206,29 @@ def table() -> str:
             f"{_fmt(diag['nearest_pixel']['median_translation_cm'])} | {r['commit']} |"
         )
     return "\n".join(lines)
+
+
+def _kept_points_again(args, workdir: Path, scene, overrides: list[str]) -> dict:
+    """The result file of ``--name`` with its ``kept_points`` measured again on the finished
+    run in ``workdir`` (e.g. to add the change intervals to a result that predates them)."""
+    from sgl_jax import diagnose, evaluate
+
+    path = RESULTS / f"{args.name}.json"
+    if not path.exists():
+        raise SystemExit(f"--kept-points updates {path}, which does not exist")
+    record = json.loads(path.read_text())
+    params, config = evaluate.load_run(workdir, overrides)
+    test = scene.split("test")
+    record["kept_points"] = diagnose.kept_point_curve(
+        params, test, config, list(SWEEP), progress=False
+    )
+    record["kept_points_measured"] = {
+        "command": "python -m benchmarks.accuracy " + shlex.join(sys.argv[1:]),
+        "commit": _commit(),
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+    }
+    print(diagnose.format_kept_points(args.name, record["kept_points"]), end="")
+    return record
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -220,6 +248,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", dest="overrides", action="append", default=[])
     parser.add_argument(
         "--no-train", action="store_true", help="measure the finished run in --workdir"
+    )
+    parser.add_argument(
+        "--kept-points",
+        action="store_true",
+        help="with --workdir: measure only the kept points' curve again, into NAME.json",
     )
     parser.add_argument("--eval-every", type=int, default=0)
     parser.add_argument("--eval-frames", type=int, default=20)
