@@ -668,7 +668,8 @@ def write_figures(
 
 
 def write_sweep_figure(sweep: dict, directory: str | Path) -> Path:
-    """The alpha-sweep plot (median errors against alpha) of a :func:`sweep_alpha` output."""
+    """The alpha-sweep plot (median errors against alpha) of a :func:`sweep_alpha` output,
+    with the kept points' panel where the output has ``kept_points`` (``bin/eval``)."""
     from sgl_jax import figures
 
     summaries = [r["summary"] for r in sweep["results"]]
@@ -678,6 +679,7 @@ def write_sweep_figure(sweep: dict, directory: str | Path) -> Path:
         np.array([s["median_rotation_deg"] for s in summaries]),
         Path(directory) / f"{_file_stem(sweep['scene'])}_alpha_sweep.png",
         title=f"{sweep['scene']}: median errors vs confidence ratio alpha",
+        kept_points=sweep.get("kept_points"),
     )
 
 

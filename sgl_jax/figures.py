@@ -243,17 +243,21 @@ def plot_alpha_sweep(
     median_rotation_deg: np.ndarray,
     path: str | Path,
     title: str = "",
+    kept_points: Sequence[dict] | None = None,
 ) -> Path:
     """Median errors ``[A]`` against alpha ``[A]`` (the paper's alpha ablation figure).
 
     As in the paper, rotation (deg) is on the left axis and translation (cm) on the right.
-    Infinite medians (half the frames or more failed) are left out of the lines.
+    Infinite medians (half the frames or more failed) are left out of the lines. With
+    ``kept_points`` (the rows of ``diagnose.kept_point_curve``) a second panel shows what each
+    alpha keeps: the kept points' median 3D (cm) and reprojection (px) errors, shaded over
+    the 90 % interval of their change from the first alpha.
     """
     alphas = np.asarray(alphas, dtype=np.float64)
     t = np.asarray(median_translation_cm, dtype=np.float64)
     r = np.asarray(median_rotation_deg, dtype=np.float64)
-    fig = _figure(figsize=(6.5, 4.2))
-    ax = fig.add_subplot(1, 1, 1)
+    fig = _figure(figsize=(6.5, 7.6 if kept_points else 4.2))
+    ax = fig.add_subplot(2 if kept_points else 1, 1, 1)
     ok_r, ok_t = np.isfinite(r), np.isfinite(t)
     ax.plot(alphas[ok_r], r[ok_r], "o-", color="tab:red", label="median rotation (deg)")
     ax.set_xlabel("confidence ratio alpha")
@@ -266,7 +270,36 @@ def plot_alpha_sweep(
     ax.legend(handles=handles, loc="upper center", fontsize=8)
     failed = int(np.sum(~(ok_r & ok_t)))
     ax.set_title(title + (f" ({failed} alphas with >= half failed)" if failed else ""))
+    if kept_points:
+        _plot_kept_points(fig.add_subplot(2, 1, 2), kept_points)
     return _save(fig, path)
+
+
+def _plot_kept_points(ax, rows: Sequence[dict]) -> None:
+    """The kept points' medians against alpha, cm on the left axis and px on the right."""
+    alphas = np.array([row["alpha"] for row in rows], np.float64)
+    right = ax.twinx()
+    for axis, key, color, marker, unit in (
+        (ax, "cm", "tab:green", "o-", "3D error (cm)"),
+        (right, "px", "tab:purple", "s--", "reprojection error (px)"),
+    ):
+        medians = np.array(
+            [np.nan if r[f"median_{key}"] is None else r[f"median_{key}"] for r in rows]
+        )
+        if np.all(np.isnan(medians)):  # no depth: no 3D error
+            continue
+        axis.plot(alphas, medians, marker, color=color, label=f"kept points' median {unit}")
+        bands = [r[f"change_{key}_interval"] for r in rows]
+        if all(band is not None for band in bands):
+            low, high = (medians[0] + np.array([band[i] for band in bands]) for i in (0, 1))
+            axis.fill_between(alphas, low, high, color=color, alpha=0.2, linewidth=0)
+        axis.set_ylabel(f"median {unit}", color=color)
+    ax.set_xlabel("confidence ratio alpha")
+    ax.grid(alpha=0.3)
+    handles = ax.get_legend_handles_labels()[0] + right.get_legend_handles_labels()[0]
+    ax.legend(handles=handles, loc="upper center", fontsize=8)
+    kept = ", ".join(f"{100 * r['kept_frac']:.0f}" for r in rows)
+    ax.set_title(f"kept points at the confidence's pixel (kept %: {kept})", fontsize=9)
 
 
 def plot_localized(

@@ -59,6 +59,27 @@ def test_all_figures_written(tmp_path):
     alphas = np.arange(0.5, 1.0, 0.1)
     med_t = np.array([5.0, 4.0, np.inf, 3.0, 6.0])
     _check_png(figures.plot_alpha_sweep(alphas, med_t, med_t / 3, tmp_path / "a.png"))
+    # With the kept points' panel (bin/eval --alpha-sweep): a second, stacked panel; a scene
+    # without depth (no cm) gets the px line alone.
+    kept = [
+        {
+            "alpha": a,
+            "kept_frac": 1.0 - a,
+            "median_px": 3.0 - a,
+            "median_cm": 5.0 - a,
+            "change_px_interval": [-a - 0.1, -a + 0.1],
+            "change_cm_interval": [-a - 0.2, -a + 0.2],
+        }
+        for a in alphas
+    ]
+    both = figures.plot_alpha_sweep(alphas, med_t, med_t / 3, tmp_path / "k.png", kept_points=kept)
+    _check_png(both)
+    heights = [cv2.imread(str(path)).shape[0] for path in (tmp_path / "a.png", both)]
+    assert heights[1] > 1.5 * heights[0]
+    px_only = [dict(row, median_cm=None, change_cm_interval=None) for row in kept]
+    _check_png(
+        figures.plot_alpha_sweep(alphas, med_t, med_t, tmp_path / "p.png", kept_points=px_only)
+    )
 
 
 def test_trajectory_rejects_bad_shapes(tmp_path):
