@@ -272,6 +272,7 @@ def plot_alpha_sweep(
     ax.set_title(title + (f" ({failed} alphas with >= half failed)" if failed else ""))
     if kept_points:
         _plot_kept_points(fig.add_subplot(2, 1, 2), kept_points)
+        fig.subplots_adjust(hspace=0.4)
     return _save(fig, path)
 
 
