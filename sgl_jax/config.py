@@ -148,6 +148,10 @@ class LossConfig:
     sparse_switch_m: float = 0.0  # > 0: DSAC*'s rule, reprojection once within this of it
 
     def __post_init__(self) -> None:
+        if self.confidence_sigma_m < 0:
+            raise ValueError(
+                f"confidence_sigma_m must be >= 0 (0: off), got {self.confidence_sigma_m}"
+            )
         start, end = self.depth_repro_ramp
         if not 0.0 <= start <= end <= 1.0:
             raise ValueError(f"depth_repro_ramp must be 0 <= start <= end <= 1, got {start, end}")

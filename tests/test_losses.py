@@ -346,6 +346,8 @@ def test_confidence_target_carries_the_points_3d_error_on_depth_frames():
     _, bce1_plain, _ = _numpy_reprojection_and_confidence(coords[1], conf[1], K, R, t, cfg)
     np.testing.assert_allclose(plain["conf_loss"], 0.5 * (bce0 + bce1_plain), rtol=1e-4)
     assert abs(bce1 - bce1_plain) > 1e-3
+    with pytest.raises(ValueError, match="confidence_sigma_m"):
+        dataclasses.replace(cfg, confidence_sigma_m=-0.05)
 
 
 def test_depth_repro_weight_ramp_matches_numpy_interpolation():
