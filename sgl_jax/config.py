@@ -108,7 +108,8 @@ class LossConfig:
     confidence_weight: float = 1.0
     # > 0: on frames with depth the confidence target also carries exp(-(d / this)^2), d (m)
     # the point's distance to its 3D target, so that c_uv rates the point in 3D as well as
-    # where it lands (issue 11 point 4; docs/DESIGN.md "Confidence target"). 0: the paper's
+    # where it lands (issue 11 point 4; docs/DESIGN.md "Confidence target with the point's 3D
+    # error"; off in every preset: it cost pose on redkitchen-dev). 0: the paper's
     # reading, the reprojection residual alone.
     confidence_sigma_m: float = 0.0
     coord_clamp_m: float = 1.0  # robust clamp of the coordinate loss
