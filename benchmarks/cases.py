@@ -125,15 +125,14 @@ def synthetic_batch(shape: Shape, seed: int = 0) -> dict[str, np.ndarray]:
     """A pipeline-shaped training batch of random images and depth targets in front of a
     camera at the origin (fixed seed)."""
     rng = np.random.default_rng(seed)
-    b, h, w = shape.batch, shape.height // 8, shape.width // 8
-    coords = rng.uniform(-1.0, 1.0, (b, h, w, 64, 3)).astype(np.float32)
-    coords[..., 2] += 3.0
+    b = shape.batch
+    depth = rng.uniform(2.0, 4.0, (b, shape.height, shape.width)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.1] = 0.0  # holes, as real depth has
     return {
         "image": rng.integers(0, 256, (b, shape.height, shape.width, 3), dtype=np.uint8),
         "K": np.broadcast_to(scaled_K(shape.height, shape.width), (b, 3, 3)).copy(),
         "cam_to_world": np.broadcast_to(np.eye(4, dtype=np.float32), (b, 4, 4)).copy(),
-        "coords": coords,
-        "valid": rng.random((b, h, w, 64)) < 0.9,
+        "depth": depth,
         "has_depth": np.ones(b, bool),
         "index": np.arange(b, dtype=np.int32),
     }

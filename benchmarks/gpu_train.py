@@ -48,6 +48,12 @@ def wall_of(row: dict, start_time: float | None) -> float | None:
     return None
 
 
+def _median(row: dict, key: str) -> float:
+    """An evaluation row's median; infinite where it has none (null: every frame failed)."""
+    value = row.get(key)
+    return float("inf") if value is None else float(value)
+
+
 def summarise(train_rows: list[dict], eval_rows: list[dict], start_time: float) -> dict:
     """Steps reached, the logged stage-1 rate, the evaluations and time to each target
     (``train_s``: seconds without the evaluations, where the loop logs it)."""
@@ -58,8 +64,7 @@ def summarise(train_rows: list[dict], eval_rows: list[dict], start_time: float) 
             (
                 r
                 for r in eval_rows
-                if r.get("test_median_cm", float("inf")) <= cm
-                and r.get("test_median_deg", float("inf")) <= deg
+                if _median(r, "test_median_cm") <= cm and _median(r, "test_median_deg") <= deg
             ),
             None,
         )

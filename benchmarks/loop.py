@@ -39,7 +39,7 @@ from benchmarks.timing import load_average
 LOOP_SCENE_FRAMES = 24  # training frames of the rendered scene (one sequence)
 LOOP_STAGE1_STEPS = 300
 LOOP_STAGE2_STEPS = 20
-ISOLATED_STEPS = {1: 50, 2: 10}
+ISOLATED_STEPS = {1: 150, 2: 20}
 
 
 class LoopTimers:

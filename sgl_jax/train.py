@@ -201,6 +201,7 @@ def _stage1_loss(
 ):
     pred = model.apply_pixel_points(params.replace(variables=variables), batch["image"])
     weight = losses.depth_repro_weight_at(config.loss, step, config.train.stage1_steps)
+    batch = targets.batch_targets(batch, config.model.patch_size)
     loss, metrics = losses.stage1_loss(pred, batch, config.loss, weight)
     return loss, {**metrics, "depth_repro_weight": weight}
 
@@ -213,8 +214,8 @@ def train_step_stage1(
     (the loss terms, ``grad_norm`` and the step's ``learning_rate``), on the device.
 
     ``batch``: the pipeline's dict (image [B, H, W, 3] uint8, K [B, 3, 3], cam_to_world
-    [B, 4, 4], coords [B, h, w, 64, 3], valid [B, h, w, 64], has_depth [B]); sharded along B
-    it runs data parallel. ``state`` is donated.
+    [B, 4, 4], depth [B, H, W], has_depth [B]; the step back-projects the depth into the
+    targets); sharded along B it runs data parallel. ``state`` is donated.
     """
     grad_fn = jax.value_and_grad(_stage1_loss, has_aux=True)
     (loss, metrics), grads = grad_fn(
@@ -329,6 +330,7 @@ def _stage2_loss(variables, params, batch, init, config: Config, step: jax.Array
         posed,
     )
     flat = {k: batch[k].reshape(B * n, *batch[k].shape[2:]) for k in _STAGE1_KEYS}
+    flat = targets.batch_targets(flat, config.model.patch_size)
     weight = losses.depth_repro_weight_at(config.loss, step, config.train.stage1_steps)
     reg, reg_metrics = losses.stage1_loss((all_points, conf), flat, config.loss, weight)
     loss = jnp.mean(l_all) + config.train.stage2_regularizer_weight * reg
@@ -342,7 +344,7 @@ def _stage2_loss(variables, params, batch, init, config: Config, step: jax.Array
     return loss, metrics
 
 
-_STAGE1_KEYS = ("K", "cam_to_world", "coords", "valid", "has_depth")
+_STAGE1_KEYS = ("K", "cam_to_world", "depth", "has_depth")
 
 
 @functools.partial(jax.jit, static_argnames=("config",), donate_argnames=("state",))

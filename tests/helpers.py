@@ -30,6 +30,7 @@ from sgl_jax.config import (
 )
 from sgl_jax.data import colmap
 from sgl_jax.data.synthetic import SyntheticSceneConfig, format_pose
+from sgl_jax.data.targets import patch_targets
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPTS = Path(__file__).resolve().parent / "scripts"
@@ -223,6 +224,12 @@ def write_project(root: Path, fmt: str = "bin", seed: int = 0):
 
 
 # ---------------------------------------------------------------- 7-Scenes and Cambridge layouts
+
+
+def example_targets(example: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(coords [h, w, 64, 3], valid [h, w, 64]) of a pipeline example: its depth
+    back-projected on the host, as the jitted steps do with the batch."""
+    return patch_targets(example["depth"], example["K"], example["cam_to_world"])
 
 
 def random_pose(rng: np.random.Generator, centre_scale: float = 1.0) -> np.ndarray:

@@ -352,3 +352,19 @@ def test_loop_timers_wrap_and_restore():
     assert (train.stage1_steps, train.stage2_steps, train.eval_every) == (6, 2, 0)
     assert train.log_every == 3
     assert config.data.image_height == 32
+
+
+def test_gpu_train_summary_skips_evaluations_where_every_frame_failed():
+    # An evaluation whose frames all failed PnP logs null medians; it reaches no target.
+    rows = [
+        {
+            "event": "eval",
+            "step": 1,
+            "wall_s": 1.0,
+            "test_median_cm": None,
+            "test_median_deg": None,
+        },
+        {"event": "eval", "step": 2, "wall_s": 2.0, "test_median_cm": 4.0, "test_median_deg": 1.5},
+    ]
+    reached = gpu_train.summarise([], rows, 0.0)["first_reached"]
+    assert {hit["step"] for hit in reached.values()} == {2}

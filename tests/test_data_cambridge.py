@@ -7,7 +7,7 @@ import pytest
 from sgl_jax.config import DataConfig
 from sgl_jax.data import DataError, check_scene, frame_example, open_scene
 
-from helpers import write_cambridge
+from helpers import example_targets, write_cambridge
 
 
 @pytest.fixture
@@ -56,11 +56,11 @@ def test_sparse_targets_reproject_onto_pixel_centres(cambridge):
     root, _ = cambridge
     frame = open_scene("KingsCollege", root, short_side=24).split("train")[0]
     example = frame_example(frame, DataConfig(image_height=24, image_width=32), rng=None)
-    valid = example["valid"]
+    coords, valid = example_targets(example)
     cells = {tuple(p) for p in np.floor(frame.sparse_pixels).astype(int)}
     assert valid.sum() == len(cells) and not example["has_depth"]
     pose = example["cam_to_world"].astype(np.float64)
-    camera = (example["coords"][valid] - pose[:3, 3]) @ pose[:3, :3]
+    camera = (coords[valid] - pose[:3, 3]) @ pose[:3, :3]
     pixels = camera @ example["K"].T.astype(np.float64)
     pixels = pixels[:, :2] / pixels[:, 2:]
     v, u, k = np.nonzero(valid)

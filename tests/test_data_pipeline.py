@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import jax
 import numpy as np
 import pytest
 
@@ -16,6 +17,7 @@ from sgl_jax.data import (
     pipeline,
 )
 from sgl_jax.data.records import Frame, FrameList
+from sgl_jax.data.targets import batch_targets, patch_targets
 
 from helpers import write_seven_scenes
 
@@ -40,13 +42,27 @@ def test_batch_has_contract_keys_shapes_and_dtypes(frames):
         "image": ((3, 24, 32, 3), np.uint8),
         "K": ((3, 3, 3), np.float32),
         "cam_to_world": ((3, 4, 4), np.float32),
-        "coords": ((3, 3, 4, 64, 3), np.float32),
-        "valid": ((3, 3, 4, 64), np.bool_),
+        "depth": ((3, 24, 32), np.float32),
         "has_depth": ((3,), np.bool_),
         "index": ((3,), np.int32),
     }
     assert {k: (v.shape, v.dtype) for k, v in batch.items()} == expected
-    assert batch["has_depth"].all() and batch["valid"].any()
+    assert batch["has_depth"].all() and (batch["depth"] > 0).any()
+
+
+def test_jitted_batch_targets_match_the_host_targets_of_each_example(frames):
+    """The steps back-project the batch's depth (``batch_targets``, jitted, any leading axes);
+    that equals the host's ``patch_targets`` of each example, to float32 rounding."""
+    batch = make_batch(frames, CONFIG, batch_size=3, seed=0, step=0)
+    stacked = {k: np.stack([batch[k]] * 2) for k in ("depth", "K", "cam_to_world")}  # [2, B]
+    out = jax.jit(batch_targets)(stacked)
+    assert out["coords"].shape == (2, 3, 3, 4, 64, 3) and out["valid"].shape == (2, 3, 3, 4, 64)
+    for slot in range(3):
+        host = patch_targets(batch["depth"][slot], batch["K"][slot], batch["cam_to_world"][slot])
+        for lead in range(2):
+            np.testing.assert_array_equal(out["valid"][lead, slot], host[1])
+            np.testing.assert_allclose(out["coords"][lead, slot], host[0], atol=1e-5)
+    assert out["valid"].any()
 
 
 def test_indices_are_a_permutation_per_epoch_and_pure():
@@ -203,9 +219,12 @@ def test_training_crops_are_random_windows_of_the_frame(frames):
         aug_saturation=0.0,
     )
     batch = make_batch(frames, config, batch_size=6, seed=0, step=0)
-    assert batch["image"].shape == (6, 16, 16, 3) and batch["valid"].shape == (6, 2, 2, 64)
+    assert batch["image"].shape == (6, 16, 16, 3) and batch["depth"].shape == (6, 16, 16)
     offsets = []
     for slot, index in enumerate(batch["index"]):
+        coords, valid = patch_targets(
+            batch["depth"][slot], batch["K"][slot], batch["cam_to_world"][slot]
+        )
         frame = frames[int(index)]
         # crop pixel + offset = frame pixel (same focal, same pose: a pure window)
         offset = frame.K[:2, 2] - batch["K"][slot][:2, 2]
@@ -215,12 +234,12 @@ def test_training_crops_are_random_windows_of_the_frame(frames):
         expected = _bilinear(frame.image.astype(np.float64), xs + offset[0], ys + offset[1])
         np.testing.assert_allclose(batch["image"][slot], expected, atol=1.01)
         # every target seen from the whole frame lands on its crop pixel's centre + offset
-        points = batch["coords"][slot][batch["valid"][slot]]
+        points = coords[valid]
         world_to_camera = np.linalg.inv(frame.cam_to_world)
         camera = points @ world_to_camera[:3, :3].T + world_to_camera[:3, 3]
         pixels = camera @ frame.K.T
         pixels = pixels[:, :2] / pixels[:, 2:]
-        cells = np.argwhere(batch["valid"][slot])  # (row, col, channel)
+        cells = np.argwhere(valid)  # (row, col, channel)
         centres = np.stack(
             [cells[:, 1] * 8 + cells[:, 2] % 8 + 0.5, cells[:, 0] * 8 + cells[:, 2] // 8 + 0.5], 1
         )

@@ -17,7 +17,7 @@ from sgl_jax.data.records import DataError, Problems
 from sgl_jax.data.seven_scenes import open_seven_scenes
 from sgl_jax.data.synthetic import SyntheticSceneConfig, make_scene
 
-from helpers import write_project
+from helpers import example_targets, write_project
 
 REPO = Path(__file__).resolve().parents[1]
 WIDTH, HEIGHT = 40, 24
@@ -249,8 +249,8 @@ def test_augmented_general_K_targets_land_on_the_source_surface(tmp_path):
     for seed in range(3):
         example = frame_example(frame, config, np.random.default_rng(seed))
         assert example["K"][0, 0] / example["K"][1, 1] == pytest.approx(70.0 / 52.0, rel=1e-5)
-        valid = example["valid"]
-        coords = example["coords"][valid].astype(np.float64)
+        coords, valid = example_targets(example)
+        coords = coords[valid].astype(np.float64)
         cam = (coords - pose[:3, 3]) @ pose[:3, :3]
         u = cam[:, :2] / cam[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
         inner = np.all((u > 1.5) & (u < [width - 1.5, height - 1.5]), axis=1)

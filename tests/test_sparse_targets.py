@@ -19,6 +19,7 @@ from sgl_jax.data.records import Frame
 from helpers import (
     LOSS_CFG,
     LOSS_GRID,
+    example_targets,
     loss_batch,
     loss_camera,
     mixed_prediction,
@@ -200,6 +201,7 @@ def test_observations_follow_the_augmentation_warp_and_survive_shrinking():
     )
     seed = 7
     example = pipeline.frame_example(frame, config, np.random.default_rng(seed))
+    coords, valid = example_targets(example)
     # The same draw as augment_frame makes, for its affine (independent of warp_pixels).
     warp = augment.sample_warp(
         np.random.default_rng(seed), frame.K, frame.cam_to_world, (64, 48), (32, 24), config
@@ -216,13 +218,13 @@ def test_observations_follow_the_augmentation_warp_and_survive_shrinking():
     inside = np.all((cells >= 0) & (cells < [32, 24]), axis=1)
     # Every observation inside the output becomes a target (collisions share one pixel); a
     # nearest warp of the splatted map would have kept about 1/4 of them at half scale.
-    assert example["valid"].sum() == len({tuple(c) for c in cells[inside]})
-    assert example["valid"].sum() > 0.6 * inside.sum()
+    assert valid.sum() == len({tuple(c) for c in cells[inside]})
+    assert valid.sum() > 0.6 * inside.sum()
     # ... each at its pixel's centre ray, at the point's depth in the new camera.
     pose = example["cam_to_world"].astype(np.float64)
-    cam = (example["coords"][example["valid"]] - pose[:3, 3]) @ pose[:3, :3]
+    cam = (coords[valid] - pose[:3, 3]) @ pose[:3, :3]
     projected = cam @ example["K"].astype(np.float64).T
-    v, u, k = np.nonzero(example["valid"])
+    v, u, k = np.nonzero(valid)
     centres = np.stack([8 * u + k % 8, 8 * v + k // 8], axis=1) + 0.5
     np.testing.assert_allclose(projected[:, :2] / projected[:, 2:], centres, atol=1e-3)
 
@@ -265,7 +267,7 @@ def test_cambridge_preset_trains_from_the_nvm_points(cambridge, tmp_path):
     batch = pipeline.make_batch(frames, config.data, 2, seed=0, step=0, augment=False)
     cells = [{tuple(p) for p in np.floor(frames[i].sparse_pixels).astype(int)} for i in (0, 1)]
     seen = sum(len(c) for c in cells)
-    assert not batch["has_depth"].any() and batch["valid"].sum() == seen > 10
+    assert not batch["has_depth"].any() and (batch["depth"] > 0).sum() == seen > 10
     result = train.train(config, scene, tmp_path / "run", progress=False)
     lines = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
     rows = [json.loads(line) for line in lines]

@@ -14,7 +14,7 @@ from sgl_jax.cli import train as train_cli
 from sgl_jax.config import Config, ModelConfig, TrainConfig
 from sgl_jax.data import bundle_batches, open_scene, pipeline
 
-from helpers import TINY_SETS
+from helpers import TINY_SETS, example_targets
 
 
 @pytest.fixture(scope="module")
@@ -144,7 +144,7 @@ def test_stage2_batches_and_steps_lower_the_loss(tiny, tmp_path):
     batch = make(3)
     n = config.train.bundle_size + 1
     assert batch["image"].shape == (2, n, 48, 64, 3)
-    assert batch["coords"].shape == (2, n, 6, 8, 64, 3)
+    assert batch["depth"].shape == (2, n, 48, 64)
     assert batch["tracks"].shape == (2, 64, n)
     # Bundle slot 0 is the anchor drawn like the stage-1 order; images are the frames'
     # un-augmented examples.
@@ -240,6 +240,7 @@ def test_bundle_batches_map_match_pixels_onto_the_cropped_example(tiny):
 
     frame = frames[1]
     example = pipeline.frame_example(frame, config.data, None)
+    coords, valid = example_targets(example)
     rows, cols = np.nonzero(frame.depth > 0)
     source = np.stack([cols, rows], -1) + 0.5  # pixel centres, as SIFT matches are stored
     depth = frame.depth[rows, cols].astype(np.float64)
@@ -264,10 +265,9 @@ def test_bundle_batches_map_match_pixels_onto_the_cropped_example(tiny):
         ok = np.all((pixels >= 0) & (pixels < (40, 24)), axis=1)
         col, row = np.floor(pixels[ok]).astype(int).T
         channel = (row % 8) * 8 + col % 8
-        target = example["coords"][row // 8, col // 8, channel]
-        valid = example["valid"][row // 8, col // 8, channel]
+        target = coords[row // 8, col // 8, channel]
         error = np.linalg.norm(target - world[ok], axis=1) / footprint[ok]
-        return np.median(error[valid])
+        return np.median(error[valid[row // 8, col // 8, channel]])
 
     assert target_error(pixels) < 0.75
     assert target_error(mapped((0.0, 0.0))) > 2.0  # the crop ignored: rows 3 px off
@@ -343,19 +343,20 @@ def _pixel_gap_px(params, frames) -> float:
 def test_confidence_pixel_gap_shrinks_with_training(tiny, tmp_path):
     """Issue 11's keypoint-point coupling on a tiny scene: with the points trained to be the
     scene point at the confidence's pixel, the confidence's pixel moves towards where the
-    point projects as training goes on."""
+    point projects as training goes on. (At 200 steps the gap was still 2.3-4.6 px and moved
+    with the batches' float rounding; by 300 it is 1.4 px from 4.1 at step 60.)"""
     scene, config, _ = tiny
     cfg = dataclasses.replace(
         config,
         loss=dataclasses.replace(config.loss, coord_target="confidence"),
         train=dataclasses.replace(
-            config.train, stage1_steps=200, stage2_steps=0, checkpoint_every=60, keep_checkpoints=5
+            config.train, stage1_steps=300, stage2_steps=0, checkpoint_every=60, keep_checkpoints=6
         ),
     )
     train.train(cfg, scene, tmp_path, progress=False)
     frames = scene.split("train")
     early = checkpoint.load_params(tmp_path / "checkpoints" / "60" / "params")
-    late = checkpoint.load_params(tmp_path / "checkpoints" / "200" / "params")
+    late = checkpoint.load_params(tmp_path / "checkpoints" / "300" / "params")
     gap_early, gap_late = _pixel_gap_px(early, frames), _pixel_gap_px(late, frames)
-    print(f"pixel gap: {gap_early:.2f} px at step 60, {gap_late:.2f} px at step 200")
-    assert gap_late < 0.8 * gap_early
+    print(f"pixel gap: {gap_early:.2f} px at step 60, {gap_late:.2f} px at step 300")
+    assert gap_late < 0.6 * gap_early

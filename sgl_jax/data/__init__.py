@@ -7,6 +7,7 @@ from sgl_jax.data.records import DataError, Frame, FrameList, Scene, drop_bad_fr
 from sgl_jax.data.scene import data_root, detect_layout, find_scene, open_scene
 from sgl_jax.data.synthetic import make_scene
 from sgl_jax.data.targets import (
+    batch_targets,
     mean_scene_coordinate,
     patch_targets,
     scene_coordinates,
@@ -21,6 +22,7 @@ __all__ = [
     "Scene",
     "augment_frame",
     "batch_indices",
+    "batch_targets",
     "check_scene",
     "data_root",
     "detect_layout",

@@ -254,12 +254,13 @@ def jitter_colors(
         rng.uniform(1.0 - a, 1.0 + a)
         for a in (config.aug_brightness, config.aug_contrast, config.aug_saturation)
     )
-    pivot = np.float32(brightness * (mean_luma(image) if pivot_luma is None else pivot_luma))
-    pixels = image.astype(np.float32) * np.float32(brightness)
-    pixels = (pixels - pivot) * np.float32(contrast) + pivot
-    grey = cv2.cvtColor(pixels, cv2.COLOR_RGB2GRAY)[..., None]
-    pixels = (pixels - grey) * np.float32(saturation) + grey
-    return np.clip(np.round(pixels), 0, 255).astype(np.uint8)
+    pivot = brightness * (mean_luma(image) if pivot_luma is None else pivot_luma)
+    # All three are affine in RGB (the luma weights sum to 1): x -> b x, then c (x - pivot) +
+    # pivot, then s (x - luma(x)) + luma(x) is  c b (s I + (1 - s) 1 luma^T) x + (1 - c) pivot,
+    # one 3x4 colour matrix that OpenCV applies in one pass, rounding and saturating to uint8.
+    mix = saturation * np.eye(3) + (1.0 - saturation) * np.outer(np.ones(3), _LUMA)
+    matrix = np.hstack([contrast * brightness * mix, np.full((3, 1), (1.0 - contrast) * pivot)])
+    return cv2.transform(image, matrix)
 
 
 def augment_frame(

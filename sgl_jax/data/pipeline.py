@@ -8,9 +8,10 @@ a batch are decoded by ``config.loader_threads`` threads; OpenCV and NumPy relea
 that thread is :func:`prefetch`, the package's one prefetcher.
 
 Batch keys: image [B, H, W, 3] uint8, K [B, 3, 3] float32, cam_to_world [B, 4, 4] float32,
-coords [B, h, w, 64, 3] float32, valid [B, h, w, 64] bool, has_depth [B] bool, index [B]
-int32. Frames without dense depth (Cambridge) get their SfM points as sparse targets in
-``coords``/``valid`` (has_depth False); frames with neither have no valid target.
+depth [B, H, W] float32 (0 = no target), has_depth [B] bool, index [B] int32. The scene
+coordinate targets are that depth back-projected (``targets.batch_targets``, inside the jitted
+steps). Frames without dense depth (Cambridge) get their SfM points splatted into ``depth`` as
+sparse targets (has_depth False); frames with neither have no valid target.
 
 ``network_frame(frame, config)`` is a frame as the network sees it without augmentation (the
 training size); evaluation and the diagnosis take test frames through it.
@@ -31,7 +32,7 @@ import numpy as np
 from sgl_jax.config import DataConfig
 from sgl_jax.data.augment import augment_frame, output_size, warp_pixels
 from sgl_jax.data.records import LOG, DataError, Frame, FrameList
-from sgl_jax.data.targets import patch_targets, sparse_depth
+from sgl_jax.data.targets import sparse_depth
 
 _ORDER_STREAM, _AUGMENT_STREAM = 0, 1  # independent RNG streams per seed
 T = TypeVar("T")
@@ -132,7 +133,8 @@ def frame_example(
     rng: np.random.Generator | None,
     patch_size: int = 8,
 ) -> dict[str, np.ndarray]:
-    """One example (the batch keys without the batch axis, no index) of a frame.
+    """One example (the batch keys without the batch axis, no index) of a frame; its scene
+    coordinate targets are ``patch_targets(depth, K, cam_to_world)``.
 
     ``rng=None``: no augmentation, only the resize/crop to the configured size; with an rng
     and ``config.crop_width`` set, the example is a random training crop of that size.
@@ -143,13 +145,11 @@ def frame_example(
         # warp of their splatted depth map would drop most of them whenever it shrinks.
         pixels = warp_pixels(frame.sparse_pixels, frame.K, frame.cam_to_world, K, pose)
         depth = sparse_depth(pixels, frame.sparse_points, pose, image.shape[1::-1])
-    coords, valid = patch_targets(depth, K, pose, patch_size)
     return dict(
         image=image,
         K=K.astype(np.float32),
         cam_to_world=pose.astype(np.float32),
-        coords=coords,
-        valid=valid,
+        depth=depth.astype(np.float32),
         has_depth=np.bool_(frame.depth is not None),
     )
 

@@ -23,29 +23,32 @@ def _xp(*arrays):
 def scene_coordinates(depth, K, cam_to_world):
     """World points [H, W, 3] float32 and validity [H, W] bool of a depth map.
 
-    depth [H, W] metres (0 = invalid) in the camera of ``K`` [3, 3]; cam_to_world [4, 4].
-    Each pixel is back-projected through its centre (x + 0.5, y + 0.5).
+    depth [H, W] metres (0 = invalid) in the camera of ``K`` [3, 3] (pinhole: K[1, 0] =
+    K[2, :2] = 0, K[2, 2] = 1; skew allowed); cam_to_world [4, 4]. Each pixel is
+    back-projected through its centre (x + 0.5, y + 0.5).
     """
     chex.assert_rank(depth, 2)
     chex.assert_shape(K, (3, 3))
     chex.assert_shape(cam_to_world, (4, 4))
     xp = _xp(depth, K, cam_to_world)
     height, width = depth.shape
-    ys, xs = xp.meshgrid(xp.arange(height), xp.arange(width), indexing="ij")
-    xs = xs.astype(xp.float32) + xp.float32(PIXEL_CENTER_OFFSET)
-    ys = ys.astype(xp.float32) + xp.float32(PIXEL_CENTER_OFFSET)
-    pose = xp.asarray(cam_to_world)
-    # M = R K^-1 maps a pixel to its world-axis ray at unit depth; written out per row because
-    # NumPy's small matmuls go through threaded BLAS, which is slow on a busy machine.
-    M = (pose[:3, :3] @ xp.linalg.inv(xp.asarray(K, pose.dtype))).astype(xp.float32)
-    centre = pose[:3, 3].astype(xp.float32)
+    K = xp.asarray(K).astype(xp.float32)
+    pose = xp.asarray(cam_to_world).astype(xp.float32)
+    offset = xp.float32(PIXEL_CENTER_OFFSET)
+    # The ray through each pixel at unit depth, K^-1 p written out elementwise: the same
+    # float32 arithmetic on the host and in the jitted step, with no matrix product that a GPU
+    # would round to TF32 (1e-3 relative: millimetres at a few metres).
+    y_cam = (xp.arange(height, dtype=xp.float32)[:, None] + offset - K[1, 2]) / K[1, 1]
+    x_cam = xp.arange(width, dtype=xp.float32)[None, :] + offset - K[0, 2] - K[0, 1] * y_cam
+    x_cam = x_cam / K[0, 0]
     z = depth.astype(xp.float32)
+    R, centre = pose[:3, :3], pose[:3, 3]
     points = xp.stack(
-        [(M[i, 0] * xs + M[i, 1] * ys + M[i, 2]) * z + centre[i] for i in range(3)], axis=-1
+        [(R[i, 0] * x_cam + R[i, 1] * y_cam + R[i, 2]) * z + centre[i] for i in range(3)],
+        axis=-1,
     )
     valid = depth > 0
-    points = xp.where(valid[..., None], points, 0.0).astype(xp.float32)
-    return points, valid
+    return xp.where(valid[..., None], points, xp.float32(0.0)), valid
 
 
 def to_patches(array, patch_size: int = 8):
@@ -69,6 +72,24 @@ def patch_targets(depth, K, cam_to_world, patch_size: int = 8):
     """
     points, valid = scene_coordinates(depth, K, cam_to_world)
     return to_patches(points, patch_size), to_patches(valid, patch_size)
+
+
+def batch_targets(batch: dict, patch_size: int = 8) -> dict:
+    """``batch`` with the patch targets of its depth maps added (JAX, jit/vmap-able).
+
+    batch: "depth" [..., H, W] float32 (0 = no target), "K" [..., 3, 3], "cam_to_world"
+    [..., 4, 4] over any leading axes; adds "coords" [..., h, w, P*P, 3] float32 and "valid"
+    [..., h, w, P*P] bool. Training batches carry depth (4 bytes a pixel, not 12 + 1) and the
+    jitted steps back-project it: the host's batch assembly shares the cores with the step.
+    """
+    depth = jnp.asarray(batch["depth"])
+    lead = depth.shape[:-2]
+    flat = lambda a, rank: jnp.asarray(a).reshape((-1,) + a.shape[a.ndim - rank :])  # noqa: E731
+    targets = jax.vmap(lambda d, k, c: patch_targets(d, k, c, patch_size))(
+        flat(depth, 2), flat(batch["K"], 2), flat(batch["cam_to_world"], 2)
+    )
+    coords, valid = (t.reshape(lead + t.shape[1:]) for t in targets)
+    return {**batch, "coords": coords, "valid": valid}
 
 
 def splat_nearest(x: np.ndarray, y: np.ndarray, z: np.ndarray, size: tuple[int, int]) -> np.ndarray:

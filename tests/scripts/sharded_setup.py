@@ -25,8 +25,9 @@ batch = dict(
     image=rng.integers(0, 256, (B, H, W, 3)).astype(np.uint8),
     K=np.tile(K, (B, 1, 1)),
     cam_to_world=np.tile(pose, (B, 1, 1)),
-    coords=(rng.normal(size=(B, H // 8, W // 8, 64, 3)) + [0, 0, 3]).astype(np.float32),
-    valid=rng.random((B, H // 8, W // 8, 64)) < 0.8,
+    depth=np.where(rng.random((B, H, W)) < 0.8, rng.uniform(2.0, 4.0, (B, H, W)), 0.0).astype(
+        np.float32
+    ),
     has_depth=np.array([True, False, True, True]),
 )
 
