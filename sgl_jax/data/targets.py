@@ -8,6 +8,8 @@ trace: jit/vmap-able).
 
 from __future__ import annotations
 
+import functools
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -83,13 +85,15 @@ def batch_targets(batch: dict, patch_size: int = 8) -> dict:
     jitted steps back-project it: the host's batch assembly shares the cores with the step.
     """
     depth = jnp.asarray(batch["depth"])
-    lead = depth.shape[:-2]
-    flat = lambda a, rank: jnp.asarray(a).reshape((-1,) + a.shape[a.ndim - rank :])  # noqa: E731
-    targets = jax.vmap(lambda d, k, c: patch_targets(d, k, c, patch_size))(
-        flat(depth, 2), flat(batch["K"], 2), flat(batch["cam_to_world"], 2)
+    lead, (height, width) = depth.shape[:-2], depth.shape[-2:]
+    per_image = jax.vmap(functools.partial(patch_targets, patch_size=patch_size))
+    coords, valid = per_image(
+        depth.reshape(-1, height, width),
+        jnp.reshape(batch["K"], (-1, 3, 3)),
+        jnp.reshape(batch["cam_to_world"], (-1, 4, 4)),
     )
-    coords, valid = (t.reshape(lead + t.shape[1:]) for t in targets)
-    return {**batch, "coords": coords, "valid": valid}
+    unflat = lambda a: a.reshape(lead + a.shape[1:])  # noqa: E731
+    return {**batch, "coords": unflat(coords), "valid": unflat(valid)}
 
 
 def splat_nearest(x: np.ndarray, y: np.ndarray, z: np.ndarray, size: tuple[int, int]) -> np.ndarray:
