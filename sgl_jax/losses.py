@@ -420,8 +420,9 @@ def stage1_loss(
             ``model.apply``, or all points ``[B, h, w, P, 3]`` as ``model.apply_pixel_points``
             returns them (P = 1: the same as ``[B, h, w, 3]``; P = 64: pixel points, each
             trained for its own pixel); a mapping with keys "coords" and "conf" works too.
-        batch: the pipeline's dict; uses "K" [B, 3, 3], "cam_to_world" [B, 4, 4],
-            "coords" [B, h, w, 64, 3], "valid" [B, h, w, 64], "has_depth" [B] bool.
+        batch: the pipeline's dict with its targets (``targets.batch_targets``); uses "K"
+            [B, 3, 3], "cam_to_world" [B, 4, 4], "coords" [B, h, w, 64, 3], "valid"
+            [B, h, w, 64], "has_depth" [B] bool.
         config: the LossConfig.
         depth_repro_weight: the weight [] of the reprojection term of frames with depth (a
             traced value works: training passes :func:`depth_repro_weight_at` of its step);
