@@ -70,6 +70,23 @@ def test_patch_targets_crops_partial_patches_and_matches_cv2_unprojection():
     np.testing.assert_allclose(points[mask], camera @ pose[:3, :3].T + pose[:3, 3], atol=2e-5)
 
 
+def test_scene_coordinates_with_skew_match_a_float64_inverse_on_host_and_under_jit():
+    """K^-1 is written out elementwise (skew included); against K^-1 p solved in float64."""
+    depth, K, pose = _scene(seed=3)
+    K = K.copy()
+    K[0, 1] = 3.5  # geometry.validate_intrinsics allows skew; augmentation does not
+    ys, xs = np.nonzero(depth > 0)
+    pixels = np.stack([xs + 0.5, ys + 0.5, np.ones(len(xs))])
+    camera = np.linalg.solve(K, pixels).T * depth[ys, xs, None].astype(np.float64)
+    expected = camera @ pose[:3, :3].T + pose[:3, 3]
+    traced = jax.jit(scene_coordinates)(
+        jnp.asarray(depth), jnp.asarray(K, jnp.float32), jnp.asarray(pose, jnp.float32)
+    )
+    for points, mask in (scene_coordinates(depth, K, pose), traced):
+        np.testing.assert_array_equal(np.asarray(mask), depth > 0)
+        np.testing.assert_allclose(np.asarray(points)[ys, xs], expected, atol=2e-5)
+
+
 def test_patch_targets_jit_and_vmap_match_numpy():
     scenes = [_scene(seed) for seed in range(3)]
     depth = jnp.asarray(np.stack([s[0] for s in scenes]))

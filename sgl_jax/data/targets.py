@@ -25,9 +25,9 @@ def _xp(*arrays):
 def scene_coordinates(depth, K, cam_to_world):
     """World points [H, W, 3] float32 and validity [H, W] bool of a depth map.
 
-    depth [H, W] metres (0 = invalid) in the camera of ``K`` [3, 3] (pinhole: K[1, 0] =
-    K[2, :2] = 0, K[2, 2] = 1; skew allowed); cam_to_world [4, 4]. Each pixel is
-    back-projected through its centre (x + 0.5, y + 0.5).
+    depth [H, W] metres (0 = invalid) in the camera of ``K`` [3, 3] (the pinhole form
+    ``geometry.validate_intrinsics`` accepts: last row [0, 0, 1], K[1, 0] = 0, skew allowed);
+    cam_to_world [4, 4]. Each pixel is back-projected through its centre (x + 0.5, y + 0.5).
     """
     chex.assert_rank(depth, 2)
     chex.assert_shape(K, (3, 3))
