@@ -63,11 +63,11 @@ def get_config(preset: str = "cpu") -> Config:
         ),
         train=TrainConfig(
             batch_size=16,
-            # Steps are a lever (on whole frames 7000 steps gave 7.6 / 7.6 / 10.7 cm against
-            # 5000's 7.38 / 8.05 / 12.16, docs/ACCURACY.md session 7); a crop step costs 1.3x a
-            # whole-frame one (8.4 against 10.6 steps/s), so 6000 keeps the fresh-clone main
-            # job inside 15 minutes on 2 cores.
-            stage1_steps=6000,
+            # Steps are a lever: with the late reprojection ramp, 7500 steps against 6000 gave
+            # 3.7 / 3.0 / 2.9 cm, 1.64 / 1.39 / 1.39 deg against 4.2 / 4.4 / 4.5 cm, 1.75 /
+            # 2.01 / 2.06 deg over seeds 0 / 1 / 2 (docs/ACCURACY.md session 17), and the
+            # fresh-clone main job stays inside 15 minutes on 2 cores (stage 1 at 11-12 steps/s).
+            stage1_steps=7500,
             stage2_steps=30,
             learning_rate=1e-3,
             warmup_steps=50,
