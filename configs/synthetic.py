@@ -67,7 +67,13 @@ def get_config(preset: str = "cpu") -> Config:
             # 3.7 / 3.0 / 2.9 cm, 1.64 / 1.39 / 1.39 deg against 4.2 / 4.4 / 4.5 cm, 1.75 /
             # 2.01 / 2.06 deg over seeds 0 / 1 / 2 (docs/ACCURACY.md session 17), and the
             # fresh-clone main job stays inside 15 minutes on 2 cores (stage 1 at 11-12 steps/s).
+            # 9000 steps brought every seed's points closer (test points 2.4-2.7 -> 2.2-2.4 cm)
+            # but not the pose (2.6 / 3.1 / 3.3 cm, 0.99 / 1.30 / 1.40 deg; session 18), for
+            # 20 % more time.
             stage1_steps=7500,
+            # The BA trainer's 30 steps: the training frames' pose improves on every seed, the
+            # test pose on four nets of six; 300 steps fit the training poses better and made the
+            # test rotation worse (docs/ACCURACY.md sessions 17-18).
             stage2_steps=30,
             learning_rate=1e-3,
             warmup_steps=50,
