@@ -44,8 +44,8 @@ def get_config(preset: str = "cpu") -> Config:
         # is in no training sequence (jitter 0.3 brought the test points' median error from 7.5
         # to 6.8 cm), while the geometric part (scale/rotation) slowed convergence too much for
         # this budget (rows syn-conf-aug-* of docs/ACCURACY.md).
-        # On crops at 7500 steps a mild one (scale 0.9-1.1, +-5 deg) gave 0.11-0.14 deg better
-        # rotation on all three seeds, translation unchanged (session 18): not yet adopted.
+        # On crops at 7500 steps a mild one (scale 0.9-1.1, +-5 deg) moved four seeds by -0.45 /
+        # +0.05 / +0.03 / -0.39 cm and -0.13 / -0.11 / -0.14 / +0.11 deg (session 18): unresolved.
         data=DataConfig(
             image_height=120,
             image_width=160,
