@@ -180,11 +180,17 @@ def kept_point_curve(
     returns one row per alpha: ``alpha``, ``kept_frac``, ``median_px``, ``median_cm``
     (None without depth) and ``change_px_interval`` / ``change_cm_interval``, the 90 %
     frame-bootstrap interval of the change of the median from the first alpha's
-    (:func:`median_change_interval`).
+    (:func:`median_change_interval`). With depth also ``median_depth_m``, the kept true
+    points' median depth in the camera, and ``median_cm_per_m`` (with its
+    ``change_cm_per_m_interval``), the 3D error over that depth: a pixel of error costs
+    more centimetres the farther its point, so a confidence that rates the image-plane error
+    (as the reprojection target trains it to) can keep farther points as alpha rises and
+    raise the 3D median while the depth-relative error falls.
     """
     alpha_array = jnp.asarray(np.asarray(alphas, np.float32))
     pooled_px: list[list[np.ndarray]] = [[] for _ in alphas]
     pooled_cm: list[list[np.ndarray]] = [[] for _ in alphas]
+    pooled_depth: list[list[np.ndarray]] = [[] for _ in alphas]
     kept, total = np.zeros(len(alphas)), 0
     patch = params.config.patch_size
     for index in progress_bar(
@@ -212,6 +218,8 @@ def kept_point_curve(
             target = targets.reshape(n, -1, 3)[np.arange(n), chosen]
             has = valid.reshape(n, -1)[np.arange(n), chosen]
             cm = np.where(has, 100.0 * np.linalg.norm(points - target, axis=-1), np.nan)
+            world_to_cam = np.linalg.inv(np.asarray(frame.cam_to_world, np.float64))
+            depth = np.where(has, target @ world_to_cam[2, :3] + world_to_cam[2, 3], np.nan)
         total += n
         for a in range(len(alphas)):
             mask = kps.mask[a]
@@ -219,23 +227,38 @@ def kept_point_curve(
             pooled_px[a].append(px[mask])
             if cm is not None:
                 pooled_cm[a].append(cm[mask])
-    change_cm = median_change_interval(pooled_cm) if pooled_cm[0] else [None] * len(alphas)
+                pooled_depth[a].append(depth[mask])
+    pooled_cm_per_m = [
+        [cm / depth for cm, depth in zip(row_cm, row_depth, strict=True)]
+        for row_cm, row_depth in zip(pooled_cm, pooled_depth, strict=True)
+    ]
+    no_depth = [None] * len(alphas)
+    change_cm = median_change_interval(pooled_cm) if pooled_cm[0] else no_depth
+    change_cm_per_m = median_change_interval(pooled_cm_per_m) if pooled_cm[0] else no_depth
     change_px = median_change_interval(pooled_px)
     rows = []
     for a, alpha in enumerate(alphas):
-        cm_values = np.concatenate(pooled_cm[a]) if pooled_cm[a] else np.array([])
-        cm_values = cm_values[np.isfinite(cm_values)]
         rows.append(
             {
                 "alpha": float(alpha),
                 "kept_frac": float(kept[a] / max(total, 1)),
                 "median_px": float(np.median(np.concatenate(pooled_px[a]))),
-                "median_cm": float(np.median(cm_values)) if cm_values.size else None,
+                "median_cm": _finite_median(pooled_cm[a]),
+                "median_depth_m": _finite_median(pooled_depth[a]),
+                "median_cm_per_m": _finite_median(pooled_cm_per_m[a]),
                 "change_px_interval": change_px[a],
                 "change_cm_interval": change_cm[a],
+                "change_cm_per_m_interval": change_cm_per_m[a],
             }
         )
     return rows
+
+
+def _finite_median(per_frame: Sequence[np.ndarray]) -> float | None:
+    """Median of the finite values pooled over the frames; None where there are none."""
+    values = np.concatenate(per_frame) if per_frame else np.array([])
+    values = values[np.isfinite(values)]
+    return float(np.median(values)) if values.size else None
 
 
 def median_change_interval(
@@ -361,14 +384,20 @@ def format_kept_points(name: str, rows: Sequence[dict]) -> str:
     lines = [
         f"{name}: the kept patches' points at the confidence's pixel, against the truth "
         f"(change from alpha {rows[0]['alpha']:g}: 90 % frame-bootstrap interval)",
-        "| alpha | kept % | median px | change px | median cm | change cm |",
-        "|---:|---:|---:|---:|---:|---:|",
+        "| alpha | kept % | median px | change px | median cm | change cm | depth m | cm per m "
+        "| change cm per m |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
+
+    def value(row: dict, key: str) -> str:
+        return "-" if row.get(key) is None else f"{row[key]:.2f}"
+
     for row in rows:
-        cm = "-" if row["median_cm"] is None else f"{row['median_cm']:.2f}"
         lines.append(
             f"| {row['alpha']:g} | {100.0 * row['kept_frac']:.1f} | {row['median_px']:.2f} | "
-            f"{change(row['change_px_interval'])} | {cm} | {change(row['change_cm_interval'])} |"
+            f"{change(row['change_px_interval'])} | {value(row, 'median_cm')} | "
+            f"{change(row['change_cm_interval'])} | {value(row, 'median_depth_m')} | "
+            f"{value(row, 'median_cm_per_m')} | {change(row.get('change_cm_per_m_interval'))} |"
         )
     return "\n".join(lines) + "\n"
 

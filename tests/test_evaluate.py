@@ -204,6 +204,35 @@ def test_frames_are_evaluated_at_the_training_size(params, frames):
     assert row["change_cm_interval"] == [0.0, 0.0]  # the first alpha against itself
 
 
+def test_kept_points_depth_split_matches_the_depth_images(params, frames):
+    # At alpha 0 every patch is kept: the kept true points' depth is the depth image's value
+    # at the confidence's pixel, and cm per m is the 3D error over it, pooled over frames.
+    config = _config()
+    (row,) = diagnose.kept_point_curve(params, frames, config, [0.0], progress=False)
+    depths, errors_cm = [], []
+    for index in range(len(frames)):
+        frame = frames[index]
+        coords, conf = model.apply(params, frame.image[None])
+        coords, conf = np.asarray(coords[0]), np.asarray(conf[0])
+        grid_h, grid_w = conf.shape[:2]
+        chosen = conf.argmax(axis=-1)
+        rows = np.arange(grid_h)[:, None] * 8 + chosen // 8
+        cols = np.arange(grid_w)[None, :] * 8 + chosen % 8
+        z = frame.depth[rows, cols].astype(np.float64)
+        pixels = np.stack([cols + 0.5, rows + 0.5, np.ones_like(z)], axis=-1)
+        in_camera = (pixels @ np.linalg.inv(frame.K).T) * z[..., None]
+        world = in_camera @ frame.cam_to_world[:3, :3].T + frame.cam_to_world[:3, 3]
+        valid = z > 0
+        depths.append(z[valid])
+        errors_cm.append(100.0 * np.linalg.norm(coords - world, axis=-1)[valid])
+    depths, errors_cm = np.concatenate(depths), np.concatenate(errors_cm)
+    np.testing.assert_allclose(row["median_depth_m"], np.median(depths), rtol=1e-5)
+    np.testing.assert_allclose(row["median_cm"], np.median(errors_cm), rtol=1e-4)
+    np.testing.assert_allclose(row["median_cm_per_m"], np.median(errors_cm / depths), rtol=1e-4)
+    assert row["change_cm_per_m_interval"] == [0.0, 0.0]
+    assert "cm per m" in diagnose.format_kept_points("tiny", [row])
+
+
 def test_median_change_interval_is_a_paired_frame_bootstrap():
     rng = np.random.default_rng(0)
     frames = [rng.normal(5.0, 1.0, size=50) for _ in range(20)]
