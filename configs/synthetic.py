@@ -40,19 +40,21 @@ def get_config(preset: str = "cpu") -> Config:
         loss=LossConfig(
             coord_target="centre", depth_repro_weight=0.03, depth_repro_weight_late=1.0
         ),
-        # Photometric augmentation only, and a strong one: the test sequence's lamp combination
-        # is in no training sequence (jitter 0.3 brought the test points' median error from 7.5
-        # to 6.8 cm), while the geometric part (scale/rotation) slowed convergence too much for
-        # this budget (rows syn-conf-aug-* of docs/ACCURACY.md).
-        # On crops at 7500 steps a mild one (scale 0.9-1.1, +-5 deg) moved four seeds by -0.45 /
-        # +0.05 / +0.03 / -0.39 cm and -0.13 / -0.11 / -0.14 / +0.11 deg (session 18): unresolved.
+        # A strong photometric augmentation: the test sequence's lamp combination is in no
+        # training sequence (jitter 0.3 brought the test points' median error from 7.5 to 6.8
+        # cm). The geometric part is mild (scale 0.9-1.1, +-5 deg; DSAC*'s 2/3-3/2 and 30 deg,
+        # and even this one on whole frames, slowed convergence too much for this budget: rows
+        # syn-conf-aug-* and s6-augmild of docs/ACCURACY.md): on crops at 7500 steps it moved
+        # seeds 0-4 by -0.45 / +0.05 / +0.03 / -0.39 / -1.15 cm and -0.13 / -0.11 / -0.14 /
+        # +0.11 / -0.40 deg, within 5 cm / 5 deg +1.7 / +1.6 / +10.0 / 0 / +18.3 points; median
+        # seed 3.55 -> 3.00 cm, 1.41 -> 1.28 deg, 76.7 -> 83.3 % (sessions 18-19).
         data=DataConfig(
             image_height=120,
             image_width=160,
             augment=True,
-            aug_scale_min=1.0,
-            aug_scale_max=1.0,
-            aug_rotation_deg=0.0,
+            aug_scale_min=0.9,
+            aug_scale_max=1.1,
+            aug_rotation_deg=5.0,
             aug_brightness=0.3,
             aug_contrast=0.3,
             aug_saturation=0.2,
