@@ -43,11 +43,12 @@ def get_config(preset: str = "cpu") -> Config:
         # A strong photometric augmentation: the test sequence's lamp combination is in no
         # training sequence (jitter 0.3 brought the test points' median error from 7.5 to 6.8
         # cm). The geometric part is mild (scale 0.9-1.1, +-5 deg; DSAC*'s 2/3-3/2 and 30 deg,
-        # and even this one on whole frames, slowed convergence too much for this budget: rows
-        # syn-conf-aug-* and s6-augmild of docs/ACCURACY.md): on crops at 7500 steps it moved
-        # seeds 0-4 by -0.45 / +0.05 / +0.03 / -0.39 / -1.15 cm and -0.13 / -0.11 / -0.14 /
-        # +0.11 / -0.40 deg, within 5 cm / 5 deg +1.7 / +1.6 / +10.0 / 0 / +18.3 points; median
-        # seed 3.55 -> 3.00 cm, 1.41 -> 1.28 deg, 76.7 -> 83.3 % (sessions 18-19).
+        # and 0.8-1.25 / 10 deg on whole frames and on crops, slowed convergence too much for
+        # this budget: rows syn-conf-aug-*, s6-augmild, s19-geoaug-strong-seed0 of
+        # docs/ACCURACY.md): on crops at 7500 steps it moved seeds 0-4 by -0.45 / +0.05 / +0.03 /
+        # -0.39 / -1.15 cm and -0.13 / -0.11 / -0.14 / +0.11 / -0.40 deg, within 5 cm / 5 deg
+        # +1.7 / +1.6 / +10.0 / 0 / +18.3 points; median over the five seeds 3.55 -> 3.00 cm,
+        # 1.41 -> 1.28 deg, 76.7 -> 83.3 % (sessions 18-19).
         data=DataConfig(
             image_height=120,
             image_width=160,
