@@ -61,26 +61,29 @@ def run(args: argparse.Namespace) -> dict:
     workdir = Path(args.workdir or Path("runs") / "acc" / args.name)
     if workdir.exists() and not (args.reuse or args.no_train or args.resume or args.kept_points):
         raise SystemExit(f"{workdir} exists; pick another --name or pass --reuse")
-    scene = train_cli.prepare_scene(args.scene, args.data_root, progress=False)
     overrides = list(args.overrides)
     if args.eval_every:
         overrides += [
             f"train.eval_every={args.eval_every}",
             f"train.eval_frames={args.eval_frames}",
         ]
-    config = train_cli.run_config(
-        train_cli.dataset_of(args.scene, scene),
+    scene, config = train_cli.open_run(
+        args.scene,
+        args.data_root,
         workdir,
         preset=args.preset,
         steps=args.steps,
         resume=False,
         overrides=tuple(overrides),
+        progress=False,
     )
     train_cli.check_bad_frames(scene, config)
-    if args.kept_points:
-        return _kept_points_again(args, workdir, scene, overrides)
-    if args.no_train:  # measure a finished run again (e.g. with other test-time settings)
+    if args.kept_points or args.no_train:  # the finished run's config, and its scene with it
         params, config = evaluate.load_run(workdir, overrides)
+        scene = train_cli.prepare_scene(args.scene, args.data_root, False, config.data)
+    if args.kept_points:
+        return _kept_points_again(args, scene, params, config)
+    if args.no_train:  # measure a finished run again (e.g. with other test-time settings)
         train_s, rates = None, {}
     else:
         started = time.perf_counter()
@@ -208,16 +211,15 @@ def table() -> str:
     return "\n".join(lines)
 
 
-def _kept_points_again(args, workdir: Path, scene, overrides: list[str]) -> dict:
+def _kept_points_again(args, scene, params, config) -> dict:
     """The result file of ``--name`` with its ``kept_points`` measured again on the finished
-    run in ``workdir`` (e.g. to add the change intervals to a result that predates them)."""
-    from sgl_jax import diagnose, evaluate
+    run (e.g. to add the change intervals to a result that predates them)."""
+    from sgl_jax import diagnose
 
     path = RESULTS / f"{args.name}.json"
     if not path.exists():
         raise SystemExit(f"--kept-points updates {path}, which does not exist")
     record = json.loads(path.read_text())
-    params, config = evaluate.load_run(workdir, overrides)
     test = scene.split("test")
     record["kept_points"] = diagnose.kept_point_curve(
         params, test, config, list(SWEEP), progress=False

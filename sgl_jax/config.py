@@ -179,6 +179,10 @@ class DataConfig:
     prefetch: int = 2
     skip_bad_frames: bool = False
     cambridge_short_side: int = 480  # Cambridge images are rescaled to this short side (px)
+    # 7-Scenes depth-to-colour calibration (data.seven_scenes.CALIBRATIONS): "none" (the cameras
+    # share centre and orientation, the dataset's poses), "baseline" or "liris" (the colour
+    # camera where the Kinect calibration puts it; poses moved onto the colour sensor).
+    seven_scenes_calibration: str = "none"
     augment: bool = True  # training batches get random scale/rotation/colour jitter
     loader_threads: int = 2  # frames decoded in parallel by the prefetch thread
     frame_cache_mb: int = 4096  # decoded training frames kept in memory (pipeline.CachedFrames)

@@ -163,14 +163,15 @@ def run_cell(cell: Cell, *, preset: str, data_root: str | Path | None, progress:
     }
     started = time.perf_counter()
     try:
-        scene = train_cli.prepare_scene(cell.scene, data_root, progress=progress)
-        config = train_cli.run_config(
-            train_cli.dataset_of(cell.scene, scene),
+        scene, config = train_cli.open_run(
+            cell.scene,
+            data_root,
             cell.workdir,
             preset=preset,
             steps=None,
             resume=True,
             overrides=cell.overrides,
+            progress=progress,
         )
         record["config"] = config_lib.to_dict(config)
         result = train.train(config, scene, cell.workdir, resume=True, progress=progress)

@@ -7,9 +7,15 @@ import cv2
 import numpy as np
 import pytest
 
+from sgl_jax.config import DataConfig
 from sgl_jax.data import DataError, check_scene, find_scene, open_scene, seven_scenes
-from sgl_jax.data.check import cross_view_distances, neighbour_pairs, sequence_of
-from sgl_jax.data.records import read_depth_mm, read_pose
+from sgl_jax.data.check import (
+    cross_view_distances,
+    depth_edge_offsets,
+    neighbour_pairs,
+    sequence_of,
+)
+from sgl_jax.data.records import Frame, read_depth_mm, read_pose
 from sgl_jax.data.seven_scenes import camera_intrinsics, register_depth
 
 from helpers import write_seven_scenes
@@ -286,3 +292,112 @@ def test_pairs_group_frames_by_sequence_across_naming_styles():
     assert neighbour_pairs(names, gap=2, max_pairs=10) == [(0, 2), (1, 3), (4, 6), (5, 7)]
     assert neighbour_pairs(names, gap=10, max_pairs=10) == [(0, 3), (4, 7)]
     assert len(neighbour_pairs(names, gap=1, max_pairs=3)) == 3
+
+
+def _rotation(rx, ry, rz):
+    R, _ = cv2.Rodrigues(np.array([rx, ry, rz], np.float64))
+    return R
+
+
+def _plane_depth(K, normal, offset, size):
+    """Depth [H, W] of the plane n . X = offset along each pixel centre's ray of K."""
+    ys, xs = np.mgrid[0 : size[1], 0 : size[0]] + 0.5
+    rays = np.stack([(xs - K[0, 2]) / K[0, 0], (ys - K[1, 2]) / K[1, 1], np.ones_like(xs)], -1)
+    return offset / (rays @ normal)
+
+
+@pytest.mark.parametrize("calibration", ["baseline", "liris"])
+def test_calibrated_registration_gives_the_colour_cameras_depth(calibration):
+    # A tilted plane seen by a depth camera beside the colour camera: registered with the
+    # depth-to-colour transform, each colour pixel gets the depth of its own ray (a NumPy ray
+    # cast in the colour camera), within the half-pixel bound; registered as if the cameras
+    # shared a centre it does not.
+    size = (160, 120)
+    T = seven_scenes.CALIBRATIONS[calibration]
+    K_depth, K_color = camera_intrinsics(size, 585.0), camera_intrinsics(size, 525.0)
+    normal, offset = np.array([0.3, -0.2, 1.0]), 0.8  # in the colour camera: n . X_c = offset
+    R, t = T[:3, :3], T[:3, 3]  # X_c = R X_d + t
+    raw = _plane_depth(K_depth, R.T @ normal, offset - normal @ t, size).astype(np.float32)
+    truth = _plane_depth(K_color, normal, offset, size)
+    registered = register_depth(raw, K_depth, K_color, size, T)
+    valid = registered > 0
+    assert valid.mean() > 0.6
+    gy, gx = np.gradient(truth)
+    bound = 0.55 * (np.abs(gx) + np.abs(gy)) + 1e-5
+    assert np.all((np.abs(registered - truth) <= bound)[valid])
+    shared_centre = register_depth(raw, K_depth, K_color, size)
+    assert np.mean((np.abs(shared_centre - truth) > bound)[shared_centre > 0]) > 0.5
+
+
+def test_calibration_moves_poses_onto_the_colour_sensor(tmp_path):
+    poses = write_seven_scenes(tmp_path / "room", size=(32, 24))
+    plain = seven_scenes.open_seven_scenes(tmp_path / "room", seven_scenes.Problems(False))
+    moved = seven_scenes.open_seven_scenes(
+        tmp_path / "room", seven_scenes.Problems(False), calibration="baseline"
+    )
+    T = seven_scenes.BASELINE_DEPTH_TO_COLOR
+    for which in ("train", "test"):
+        for i, name in enumerate(plain[which].names):
+            np.testing.assert_allclose(plain[which].cam_to_world[i], poses[name], atol=1e-6)
+            expected = poses[name] @ np.linalg.inv(T)
+            np.testing.assert_allclose(moved[which].cam_to_world[i], expected, atol=1e-6)
+            np.testing.assert_allclose(moved[which][i].cam_to_world, expected, atol=1e-6)
+    # the colour centre is 2.56 cm from the depth centre, along the depth camera's x axis
+    centre_shift = moved["train"].cam_to_world[0, :3, 3] - plain["train"].cam_to_world[0, :3, 3]
+    np.testing.assert_allclose(
+        centre_shift,
+        plain["train"].cam_to_world[0, :3, :3] @ [0.02556, -0.0001, -0.00203],
+        atol=2e-5,
+    )
+    # the same data option reaches the loader through open_scene
+    via_config = open_scene(
+        "room", tmp_path, config=DataConfig(seven_scenes_calibration="baseline")
+    ).split("train")
+    np.testing.assert_allclose(via_config.cam_to_world, moved["train"].cam_to_world)
+    with pytest.raises(ValueError, match="calibration must be one of"):
+        seven_scenes.open_seven_scenes(
+            tmp_path / "room", seven_scenes.Problems(False), calibration="x"
+        )
+    with pytest.raises(ValueError, match="rendered at the dataset's poses"):
+        seven_scenes.open_seven_scenes(
+            tmp_path / "room",
+            seven_scenes.Problems(False),
+            depth_dir=tmp_path / "room",
+            calibration="liris",
+        )
+
+
+def test_depth_edge_offset_finds_a_known_misregistration():
+    # A frame whose colour edge (a vertical step, plus a horizontal one) lies 7 px right of and
+    # 3 px below its depth edges: the offset reads (+7, +3) in the band of the edge's depth.
+    rng = np.random.default_rng(0)
+    image = np.full((120, 160, 3), 60, np.uint8)
+    image[:, 87:] = 200
+    image[63:, :] //= 2
+    image = (image + rng.integers(0, 4, image.shape)).astype(np.uint8)
+    depth = np.full((120, 160), 2.0, np.float32)
+    depth[:, 80:] = 1.0
+    depth[60:, :] += 1.0
+    offsets = depth_edge_offsets([Frame(image, np.eye(3), np.eye(4), depth, "f")], max_shift=10)
+    assert [o["depth_m"] for o in offsets] == [[0.0, 1.5], [1.5, 2.5], [2.5, None]]
+    pooled = [(o["dx"], o["dy"]) for o in offsets if o["edges"]]
+    assert pooled and all(shift == (7, 3) for shift in pooled)
+
+
+def test_real_redkitchen_depth_needs_the_baseline_calibration(shared_7scenes):
+    # The evidence behind the 7-Scenes presets' calibration (docs/ACCURACY.md, session 20):
+    # without it the colour edges sit up to 11 px (640x480) left of the depth edges, more the
+    # nearer they are (a parallax); with the 2.56 cm baseline within 2 px at every depth.
+    if not (shared_7scenes / "redkitchen-dev").is_dir():
+        pytest.skip("redkitchen-dev not in the shared data")
+    offsets = {}
+    for calibration in ("none", "baseline"):
+        frames = open_scene(
+            "redkitchen-dev",
+            shared_7scenes,
+            config=DataConfig(seven_scenes_calibration=calibration),
+        ).split("train")
+        offsets[calibration] = depth_edge_offsets([frames[i] for i in range(0, 400, 50)])
+    near, middle, far = (o["dx"] for o in offsets["none"])
+    assert near <= -8 and near < middle < 0 and near < far < 0
+    assert all(abs(o["dx"]) <= 2 and abs(o["dy"]) <= 2 for o in offsets["baseline"])

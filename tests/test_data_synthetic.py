@@ -160,6 +160,7 @@ def test_command_line_tools_write_and_check_a_scene(tmp_path):
         "valid_depth_fraction",
         "scene_bounds",
         "cross_view_depth_error_cm",
+        "depth_edge_offsets_px",
         "bad_frames",
     }
     assert (report["train_frames"], report["test_frames"], report["image_size"]) == (
@@ -167,6 +168,10 @@ def test_command_line_tools_write_and_check_a_scene(tmp_path):
         2,
         [160, 120],
     )
+    # the renderer's depth camera shares the colour camera's centre: its edges meet the colour
+    # edges where they should (the real Kinect's do not without calibration)
+    offsets = [o for o in report["depth_edge_offsets_px"] if o["edges"]]
+    assert offsets and all(abs(o["dx"]) <= 1 and abs(o["dy"]) <= 1 for o in offsets), offsets
     missing = subprocess.run(
         [sys.executable, repo / "bin/check-data", "--scene", "nope", "--data-root", tmp_path],
         capture_output=True,

@@ -19,7 +19,7 @@ from sgl_jax import checkpoint, data, model, train
 from sgl_jax import config as config_lib
 from sgl_jax import sharding as sharding_lib
 from sgl_jax.cli import common
-from sgl_jax.config import Config
+from sgl_jax.config import Config, DataConfig
 from sgl_jax.data import synthetic
 from sgl_jax.data.pgt import add_poses_argument, apply_pose_override
 from sgl_jax.data.records import DataError
@@ -45,9 +45,17 @@ def scale_steps(config: Config, steps: int) -> Config:
     return dataclasses.replace(config, train=train_cfg)
 
 
-def prepare_scene(name: str, data_root: str | Path | None, progress: bool = True) -> Any:
+def prepare_scene(
+    name: str,
+    data_root: str | Path | None,
+    progress: bool = True,
+    config: DataConfig | None = None,
+) -> Any:
     """Opens scene ``name``; ``synthetic`` is rendered first (small preset) if it is absent.
 
+    ``config``: the run's data options that shape how frames load (7-Scenes calibration,
+    Cambridge image size); the scene is first opened without them to pick the preset
+    (:func:`dataset_of`), then again with the preset's.
     Files that are bad already when the scene opens (poses, split lists) are skipped and kept
     in ``scene.bad_frames``; :func:`check_bad_frames` decides what happens to them.
     """
@@ -56,8 +64,8 @@ def prepare_scene(name: str, data_root: str | Path | None, progress: bool = True
         if not (folder / "TrainSplit.txt").exists():
             print(f"writing the synthetic scene to {folder}")
             synthetic.make_scene(folder, "small", seed=0, progress=progress)
-        return data.open_scene(str(folder.absolute()), skip_bad_frames=True)
-    return data.open_scene(name, data_root, skip_bad_frames=True)
+        return data.open_scene(str(folder.absolute()), config=config, skip_bad_frames=True)
+    return data.open_scene(name, data_root, config=config, skip_bad_frames=True)
 
 
 def dataset_of(name: str, scene: Any) -> str:
@@ -96,6 +104,31 @@ def run_config(
         config = config_lib.load_preset(dataset, preset)
     config = config_lib.override(config, list(overrides))
     return scale_steps(config, steps) if steps is not None else config
+
+
+def open_run(
+    name: str,
+    data_root: str | Path | None,
+    workdir: Path,
+    *,
+    preset: str,
+    steps: int | None,
+    resume: bool,
+    overrides: tuple[str, ...] = (),
+    progress: bool = True,
+) -> tuple[Any, Config]:
+    """(Scene, Config) of a run: the scene is opened once to pick the preset
+    (:func:`dataset_of`, :func:`run_config`), then again with the run's data options, which
+    shape how its frames load (7-Scenes calibration, Cambridge image size)."""
+    config = run_config(
+        dataset_of(name, prepare_scene(name, data_root, progress=progress)),
+        workdir,
+        preset=preset,
+        steps=steps,
+        resume=resume,
+        overrides=overrides,
+    )
+    return prepare_scene(name, data_root, progress=progress, config=config.data), config
 
 
 def bad_frame_message(error: DataError, scene: str, data_root: str | None) -> str:
@@ -204,15 +237,16 @@ def _train(args: argparse.Namespace) -> int:
     sharding_lib.maybe_initialize_distributed()
     preset = args.preset or ("cpu" if jax.default_backend() == "cpu" else "paper")
     workdir = common.writable_dir(args.workdir or Path("runs") / Path(args.scene).name, "workdir")
-    scene = apply_pose_override(prepare_scene(args.scene, args.data_root), *args.poses)
-    config = run_config(
-        dataset_of(args.scene, scene),
+    scene, config = open_run(
+        args.scene,
+        args.data_root,
         workdir,
         preset=preset,
         steps=args.steps,
         resume=args.resume,
         overrides=tuple(args.overrides),
     )
+    scene = apply_pose_override(scene, *args.poses)
     started = time.perf_counter()
     try:
         check_bad_frames(scene, config)

@@ -87,8 +87,9 @@ def open_scene(
 ) -> Scene:
     """Opens scene ``name`` (see module doc for discovery) with its layout detected.
 
-    ``config`` supplies defaults (``skip_bad_frames``, ``cambridge_short_side``); explicit
-    options override it. ``depth_dir``: 7-Scenes depth already rendered in the colour camera.
+    ``config`` supplies defaults (``skip_bad_frames``, ``cambridge_short_side``) and the
+    7-Scenes calibration (``seven_scenes_calibration``); explicit options override it.
+    ``depth_dir``: 7-Scenes depth already rendered in the colour camera.
     ``short_side``: Cambridge images are rescaled to this short side (K scaled to match;
     default ``config.cambridge_short_side``); COLMAP projects too (default: as stored).
     ``sparse``: Cambridge frames carry the SfM points they see.
@@ -101,7 +102,9 @@ def open_scene(
     if depth_dir is not None and layout != "7scenes":
         raise ValueError(f"depth_dir applies to 7-Scenes scenes only; {folder} is {layout}")
     if layout == "7scenes":
-        splits = seven_scenes.open_seven_scenes(folder, problems, depth_dir=depth_dir)
+        splits = seven_scenes.open_seven_scenes(
+            folder, problems, depth_dir=depth_dir, calibration=config.seven_scenes_calibration
+        )
     elif layout == "cambridge":
         splits = cambridge.open_cambridge(
             folder,

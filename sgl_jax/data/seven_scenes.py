@@ -6,6 +6,19 @@ each sequence folder holds ``frame-NNNNNN.color.png`` (or ``.color.jpg``),
 (camera-to-world). The raw depth comes from the depth camera (focal 585 at 640x480), so it is
 re-registered into the colour camera (focal 525) by back-projection, projection and a
 nearest-depth z-buffer; ``depth_dir`` instead reads depth already rendered in the colour camera.
+
+The dataset's poses are the depth camera's (KinectFusion tracked it), and the colour camera
+sits beside it. ``calibration`` says how the two relate (:data:`CALIBRATIONS`): ``"none"``
+treats them as sharing centre and orientation (the dataset's own convention, and that of depth
+rendered at its poses); ``"baseline"`` places the colour camera at the published Kinect
+calibration's offset (2.56 cm along the depth camera's x axis) with the same orientation;
+``"liris"`` applies that whole published calibration, rotation included (ACE's "calibrated"
+7-Scenes setup). Either of the last two moves each depth point into the colour camera before
+it is projected, and maps each pose onto the colour sensor (``cam_to_world @
+inv(depth_to_color)``), so that a colour pixel's target is the scene point that pixel saw.
+On redkitchen-dev the colour edges sit 11 / 9 / 5 px (640x480) beside the depth edges at
+depths under 1.5 / 1.5-2.5 / over 2.5 m without calibration (a parallax), 0-2 px with
+``"baseline"`` and 3-5 px the other way with ``"liris"`` (docs/ACCURACY.md, session 20).
 """
 
 from __future__ import annotations
@@ -33,6 +46,40 @@ REFERENCE_SIZE = (640, 480)
 COLOR_FOCAL = 525.0
 DEPTH_FOCAL = 585.0
 PRINCIPAL_POINT = (320.0, 240.0)
+# Depth-camera coordinates -> colour-camera coordinates (metres) of the Kinect v1 calibration
+# published with the LIRIS activities dataset (projet.liris.cnrs.fr/voir/activities-dataset/
+# kinect-calibration.html), the one ACE's "calibrated" 7-Scenes setup applies.
+LIRIS_DEPTH_TO_COLOR = np.array(
+    [
+        [
+            9.9996518012567637e-01,
+            2.6765126468950343e-03,
+            -7.9041012313000904e-03,
+            -2.5558943178152542e-02,
+        ],
+        [
+            -2.7409311281316700e-03,
+            9.9996302803027592e-01,
+            -8.1504520778013286e-03,
+            1.0109636268061706e-04,
+        ],
+        [
+            7.8819942130445332e-03,
+            8.1718328771890631e-03,
+            9.9993554558014031e-01,
+            2.0318321729487039e-03,
+        ],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
+)
+BASELINE_DEPTH_TO_COLOR = np.eye(4)
+BASELINE_DEPTH_TO_COLOR[:3, 3] = LIRIS_DEPTH_TO_COLOR[:3, 3]
+# calibration name -> depth-to-colour transform [4, 4] (None: shared centre and orientation)
+CALIBRATIONS: dict[str, np.ndarray | None] = {
+    "none": None,
+    "baseline": BASELINE_DEPTH_TO_COLOR,
+    "liris": LIRIS_DEPTH_TO_COLOR,
+}
 
 SPLIT_FILES = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}
 COLOR_SUFFIXES = (".color.png", ".color.jpg")
@@ -47,23 +94,30 @@ def camera_intrinsics(size: tuple[int, int], focal: float = COLOR_FOCAL) -> np.n
 
 
 def register_depth(
-    depth: np.ndarray, K_depth: np.ndarray, K_color: np.ndarray, color_size: tuple[int, int]
+    depth: np.ndarray,
+    K_depth: np.ndarray,
+    K_color: np.ndarray,
+    color_size: tuple[int, int],
+    depth_to_color: np.ndarray | None = None,
 ) -> np.ndarray:
     """Depth [H, W] float32 in the colour camera of raw depth [Hd, Wd] (metres, 0 = invalid).
 
-    Both cameras share centre and orientation (7-Scenes' convention); each valid depth pixel
-    centre is back-projected with ``K_depth``, projected with ``K_color`` and written to the
-    colour pixel containing it; where several land in one pixel the nearest depth wins.
+    Each valid depth pixel centre is back-projected with ``K_depth``, moved into the colour
+    camera by ``depth_to_color`` [4, 4] (default: none, both cameras share centre and
+    orientation, 7-Scenes' convention), projected with ``K_color`` and written, with its
+    colour-camera depth, to the colour pixel containing it; where several land in one pixel the
+    nearest depth wins.
 
     With both intrinsics free of skew (the 7-Scenes cameras) a depth pixel's colour pixel does
     not depend on its depth and its column depends on its column alone (its row on its row),
     so the z-buffer is a minimum over fixed, contiguous blocks of depth pixels: two
     ``np.minimum.reduceat`` passes (:func:`_register_separable`, the same result as the
-    general per-pixel splat, about 10x faster). Other intrinsics take the general path.
+    general per-pixel splat, about 10x faster). Other intrinsics, and any extrinsics, take the
+    general path.
     """
-    if _separable(K_depth) and _separable(K_color):
+    if depth_to_color is None and _separable(K_depth) and _separable(K_color):
         return _register_separable(depth, K_depth, K_color, color_size)
-    return _register_splat(depth, K_depth, K_color, color_size)
+    return _register_splat(depth, K_depth, K_color, color_size, depth_to_color)
 
 
 def _separable(K: np.ndarray) -> bool:
@@ -115,9 +169,14 @@ def _register_separable(
 
 
 def _register_splat(
-    depth: np.ndarray, K_depth: np.ndarray, K_color: np.ndarray, color_size: tuple[int, int]
+    depth: np.ndarray,
+    K_depth: np.ndarray,
+    K_color: np.ndarray,
+    color_size: tuple[int, int],
+    depth_to_color: np.ndarray | None = None,
 ) -> np.ndarray:
-    """:func:`register_depth` for any intrinsics: every depth pixel projected and z-buffered."""
+    """:func:`register_depth` for any intrinsics and extrinsics: every depth pixel projected
+    and z-buffered."""
     rows, cols = np.nonzero(depth > 0)
     z = depth[rows, cols].astype(np.float64)
     u, v = cols + PIXEL_CENTER_OFFSET, rows + PIXEL_CENTER_OFFSET
@@ -125,13 +184,19 @@ def _register_splat(
     # many times slower than these elementwise ops on a busy machine.
     Kd = np.linalg.inv(K_depth)
     points = [(Kd[i, 0] * u + Kd[i, 1] * v + Kd[i, 2]) * z for i in range(3)]
+    if depth_to_color is not None:
+        T = np.asarray(depth_to_color, np.float64)
+        points = [
+            T[i, 0] * points[0] + T[i, 1] * points[1] + T[i, 2] * points[2] + T[i, 3]
+            for i in range(3)
+        ]
     image = [
         K_color[i, 0] * points[0] + K_color[i, 1] * points[1] + K_color[i, 2] * points[2]
         for i in range(3)
     ]
     x = np.floor(image[0] / image[2]).astype(np.int64)
     y = np.floor(image[1] / image[2]).astype(np.int64)
-    return splat_nearest(x, y, z, color_size)
+    return splat_nearest(x, y, points[2], color_size)
 
 
 def parse_split_file(path: Path, problems: Problems) -> list[int]:
@@ -165,8 +230,16 @@ def _depth_candidates(depth_dir: Path, sequence: str, stem: str) -> list[Path]:
 class _SevenScenesSplit:
     """File lists of one split; ``load(i)`` reads frame i."""
 
-    def __init__(self, root: Path, which: str, depth_dir: Path | None, problems: Problems) -> None:
+    def __init__(
+        self,
+        root: Path,
+        which: str,
+        depth_dir: Path | None,
+        problems: Problems,
+        depth_to_color: np.ndarray | None,
+    ) -> None:
         self.depth_dir = depth_dir
+        self.depth_to_color = depth_to_color
         self.names: list[str] = []
         self.colors: list[Path] = []
         self.depths: list[Path] = []
@@ -200,6 +273,8 @@ class _SevenScenesSplit:
         if not self.names:
             raise DataError(root / SPLIT_FILES[which], "no usable frames in this split")
         self.cam_to_world = np.stack(poses)
+        if depth_to_color is not None:  # the depth camera's poses onto the colour sensor
+            self.cam_to_world = self.cam_to_world @ np.linalg.inv(depth_to_color)
         self.image_size = image_size(self.colors[0])
         self.K_color = camera_intrinsics(self.image_size, COLOR_FOCAL)
 
@@ -231,7 +306,7 @@ class _SevenScenesSplit:
                     f"{self.image_size[0]}x{self.image_size[1]}",
                 )
             K_depth = camera_intrinsics(depth_size, DEPTH_FOCAL)
-            depth = register_depth(raw, K_depth, self.K_color, self.image_size)
+            depth = register_depth(raw, K_depth, self.K_color, self.image_size, self.depth_to_color)
         return Frame(
             image=image,
             K=self.K_color.copy(),
@@ -246,15 +321,30 @@ def is_seven_scenes(root: Path) -> bool:
 
 
 def open_seven_scenes(
-    root: Path, problems: Problems, depth_dir: str | Path | None = None
+    root: Path,
+    problems: Problems,
+    depth_dir: str | Path | None = None,
+    calibration: str = "none",
 ) -> dict[str, FrameList]:
-    """Both splits of a 7-Scenes scene folder as lazily loaded :class:`FrameList` s."""
+    """Both splits of a 7-Scenes scene folder as lazily loaded :class:`FrameList` s.
+
+    ``calibration``: a key of :data:`CALIBRATIONS` (module docstring); depth read from
+    ``depth_dir`` is already in a colour camera at the dataset's poses, so it takes ``"none"``.
+    """
+    if calibration not in CALIBRATIONS:
+        raise ValueError(f"calibration must be one of {sorted(CALIBRATIONS)}, got {calibration!r}")
     depth_path = None if depth_dir is None else Path(depth_dir)
     if depth_path is not None and not depth_path.is_dir():
         raise DataError(depth_path, "depth_dir is not a folder")
+    if depth_path is not None and calibration != "none":
+        raise ValueError(
+            f"depth_dir holds depth rendered at the dataset's poses; calibration {calibration!r} "
+            "would move the poses off it (use calibration 'none')"
+        )
+    depth_to_color = CALIBRATIONS[calibration]
     splits = {}
     for which in SPLIT_FILES:
-        split = _SevenScenesSplit(root, which, depth_path, problems)
+        split = _SevenScenesSplit(root, which, depth_path, problems, depth_to_color)
         splits[which] = FrameList(
             names=split.names,
             cam_to_world=split.cam_to_world,
