@@ -16,9 +16,10 @@ calibration's offset (2.56 cm along the depth camera's x axis) with the same ori
 7-Scenes setup). Either of the last two moves each depth point into the colour camera before
 it is projected, and maps each pose onto the colour sensor (``cam_to_world @
 inv(depth_to_color)``), so that a colour pixel's target is the scene point that pixel saw.
-On redkitchen-dev the colour edges sit 11 / 9 / 5 px (640x480) beside the depth edges at
+On redkitchen-dev the colour edges sit 11 / 6 / 4 px (640x480) beside the depth edges at
 depths under 1.5 / 1.5-2.5 / over 2.5 m without calibration (a parallax), 0-2 px with
-``"baseline"`` and 3-5 px the other way with ``"liris"`` (docs/ACCURACY.md, session 20).
+``"baseline"`` and 6-7 px the other way with ``"liris"``; ``"baseline"`` still did not give a
+better pose there, so the presets keep ``"none"`` (docs/ACCURACY.md, session 20).
 """
 
 from __future__ import annotations
