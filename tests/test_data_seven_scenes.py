@@ -385,7 +385,7 @@ def test_depth_edge_offset_finds_a_known_misregistration():
 
 
 def test_real_redkitchen_depth_needs_the_baseline_calibration(shared_7scenes):
-    # The evidence behind the 7-Scenes presets' calibration (docs/ACCURACY.md, session 20):
+    # The measurement behind the calibration option (docs/ACCURACY.md, session 20):
     # without it the colour edges sit up to 11 px (640x480) left of the depth edges, more the
     # nearer they are (a parallax); with the 2.56 cm baseline within 2 px at every depth.
     if not (shared_7scenes / "redkitchen-dev").is_dir():
