@@ -67,20 +67,21 @@ def run(args: argparse.Namespace) -> dict:
             f"train.eval_every={args.eval_every}",
             f"train.eval_frames={args.eval_frames}",
         ]
-    scene, config = train_cli.open_run(
-        args.scene,
-        args.data_root,
-        workdir,
-        preset=args.preset,
-        steps=args.steps,
-        resume=False,
-        overrides=tuple(overrides),
-        progress=False,
-    )
-    train_cli.check_bad_frames(scene, config)
     if args.kept_points or args.no_train:  # the finished run's config, and its scene with it
         params, config = evaluate.load_run(workdir, overrides)
         scene = train_cli.prepare_scene(args.scene, args.data_root, False, config.data)
+    else:
+        scene, config = train_cli.open_run(
+            args.scene,
+            args.data_root,
+            workdir,
+            preset=args.preset,
+            steps=args.steps,
+            resume=False,
+            overrides=tuple(overrides),
+            progress=False,
+        )
+    train_cli.check_bad_frames(scene, config)
     if args.kept_points:
         return _kept_points_again(args, scene, params, config)
     if args.no_train:  # measure a finished run again (e.g. with other test-time settings)

@@ -15,7 +15,7 @@ from sgl_jax.data.check import (
     neighbour_pairs,
     sequence_of,
 )
-from sgl_jax.data.records import Frame, read_depth_mm, read_pose
+from sgl_jax.data.records import Frame, Problems, read_depth_mm, read_pose
 from sgl_jax.data.seven_scenes import camera_intrinsics, register_depth
 
 from helpers import write_seven_scenes
@@ -331,9 +331,9 @@ def test_calibrated_registration_gives_the_colour_cameras_depth(calibration):
 
 def test_calibration_moves_poses_onto_the_colour_sensor(tmp_path):
     poses = write_seven_scenes(tmp_path / "room", size=(32, 24))
-    plain = seven_scenes.open_seven_scenes(tmp_path / "room", seven_scenes.Problems(False))
+    plain = seven_scenes.open_seven_scenes(tmp_path / "room", Problems(False))
     moved = seven_scenes.open_seven_scenes(
-        tmp_path / "room", seven_scenes.Problems(False), calibration="baseline"
+        tmp_path / "room", Problems(False), calibration="baseline"
     )
     T = seven_scenes.BASELINE_DEPTH_TO_COLOR
     for which in ("train", "test"):
@@ -355,13 +355,11 @@ def test_calibration_moves_poses_onto_the_colour_sensor(tmp_path):
     ).split("train")
     np.testing.assert_allclose(via_config.cam_to_world, moved["train"].cam_to_world)
     with pytest.raises(ValueError, match="calibration must be one of"):
-        seven_scenes.open_seven_scenes(
-            tmp_path / "room", seven_scenes.Problems(False), calibration="x"
-        )
+        seven_scenes.open_seven_scenes(tmp_path / "room", Problems(False), calibration="x")
     with pytest.raises(ValueError, match="rendered at the dataset's poses"):
         seven_scenes.open_seven_scenes(
             tmp_path / "room",
-            seven_scenes.Problems(False),
+            Problems(False),
             depth_dir=tmp_path / "room",
             calibration="liris",
         )

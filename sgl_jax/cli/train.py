@@ -54,8 +54,7 @@ def prepare_scene(
     """Opens scene ``name``; ``synthetic`` is rendered first (small preset) if it is absent.
 
     ``config``: the run's data options that shape how frames load (7-Scenes calibration,
-    Cambridge image size); the scene is first opened without them to pick the preset
-    (:func:`dataset_of`), then again with the preset's.
+    Cambridge image size; :func:`open_run` passes the preset's).
     Files that are bad already when the scene opens (poses, split lists) are skipped and kept
     in ``scene.bad_frames``; :func:`check_bad_frames` decides what happens to them.
     """
