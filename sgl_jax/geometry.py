@@ -143,6 +143,17 @@ def rotation_error_deg(R_gt: jnp.ndarray, R: jnp.ndarray) -> jnp.ndarray:
     return jnp.degrees(rotation_angle(R_gt, R))
 
 
+def optical_axis_twist_deg(R: jnp.ndarray) -> jnp.ndarray:
+    """The twist (degrees, in (-180, 180]) of rotation ``R`` [3, 3] about the camera's z axis.
+
+    The swing-twist split ``R = swing @ twist``, twist about z and swing about an axis in the
+    x-y plane, read from the quaternion: twist = 2 atan2(q_z, q_w) = 2 atan2(R[1, 0] -
+    R[0, 1], 1 + trace R). It is the in-plane ("roll") part of a relative camera rotation, the
+    part an image rotation (the training augmentation) reproduces.
+    """
+    return jnp.degrees(2.0 * jnp.arctan2(R[1, 0] - R[0, 1], 1.0 + jnp.trace(R)))
+
+
 def validate_intrinsics(K: np.ndarray) -> None:
     """Raises ``ValueError`` unless ``K`` is a finite 3x3 pinhole matrix with positive focals."""
     K = np.asarray(K)

@@ -14,6 +14,7 @@ from sgl_jax.data.check import (
     depth_edge_offsets,
     neighbour_pairs,
     sequence_of,
+    viewpoint_coverage,
 )
 from sgl_jax.data.records import Frame, Problems, read_depth_mm, read_pose
 from sgl_jax.data.seven_scenes import camera_intrinsics, register_depth
@@ -399,3 +400,28 @@ def test_real_redkitchen_depth_needs_the_baseline_calibration(shared_7scenes):
     near, middle, far = (o["dx"] for o in offsets["none"])
     assert near <= -8 and near < middle < 0 and near < far < 0
     assert all(abs(o["dx"]) <= 2 and abs(o["dy"]) <= 2 for o in offsets["baseline"])
+
+
+def test_viewpoint_coverage_measures_distance_roll_and_scale():
+    # Training cameras 1 m apart on a line, all looking down +z; one test camera is training
+    # camera 3 moved 0.5 m back along its optical axis and rolled 12 deg about it, and sees a
+    # wall 2.5 m ahead (2.0 m from camera 3): nearest view 3 at 50 cm, 12 deg, roll 12 deg, the
+    # wall seen at 2.5 / 2.0 = 1.25 times the training depth.
+    K = camera_intrinsics((640, 480))
+    train = np.tile(np.eye(4), (6, 1, 1))
+    train[:, 0, 3] = np.arange(6.0)
+    roll, _ = cv2.Rodrigues(np.array([0.0, 0.0, np.radians(12.0)]))
+    test = np.eye(4)
+    test[:3, :3] = roll
+    test[:3, 3] = [3.0, 0.0, -0.5]
+    grid = np.stack(np.meshgrid(np.linspace(-0.5, 0.5, 9), np.linspace(-0.4, 0.4, 9)), -1)
+    wall = np.concatenate([grid.reshape(-1, 2) + [3.0, 0.0], np.full((81, 1), 2.0)], axis=1)
+    report = viewpoint_coverage(train, test[None], [wall], np.tile(K, (6, 1, 1)), (640, 480))
+    assert report["frames"] == 1
+    np.testing.assert_allclose(report["distance_cm"]["median"], 50.0, atol=1e-6)
+    np.testing.assert_allclose(report["angle_deg"]["median"], 12.0, atol=1e-6)
+    np.testing.assert_allclose(report["roll_deg"]["max"], 12.0, atol=1e-6)
+    np.testing.assert_allclose(report["depth_ratio"]["median"], 1.25, atol=1e-9)
+    # without points there is no scale; without a test split no report
+    assert viewpoint_coverage(train, test[None])["depth_ratio"] is None
+    assert viewpoint_coverage(train, np.zeros((0, 4, 4))) is None

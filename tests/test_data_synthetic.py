@@ -111,6 +111,8 @@ def test_written_depth_is_consistent_across_views(room_scene):
     assert report["bad_frames"] == []
     # at 32x24 a pixel spans ~8 cm at 2 m: agreement to a few cm shows depth, K and poses agree
     assert report["cross_view_depth_error_cm"] < 5.0
+    views = report["test_viewpoints"]
+    assert views["frames"] == report["test_frames"] and views["depth_ratio"] is not None
 
 
 def test_deterministic_for_a_seed(tmp_path, room_scene):
@@ -161,6 +163,7 @@ def test_command_line_tools_write_and_check_a_scene(tmp_path):
         "scene_bounds",
         "cross_view_depth_error_cm",
         "depth_edge_offsets_px",
+        "test_viewpoints",
         "bad_frames",
     }
     assert (report["train_frames"], report["test_frames"], report["image_size"]) == (

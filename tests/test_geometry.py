@@ -105,3 +105,25 @@ def test_patch_pixel_order_is_row_major_inside_patch():
 def test_validate_intrinsics_rejects_bad_matrices(K, message):
     with pytest.raises(ValueError, match=message):
         geometry.validate_intrinsics(K)
+
+
+def test_optical_axis_twist_is_the_roll_under_any_swing():
+    # R = swing @ twist: a twist of 15 deg about z after a 20 deg swing about x (and about an
+    # axis in the x-y plane) reads 15; a pure roll reads itself; jit gives the same.
+    def rodrigues(axis, degrees):
+        rotation, _ = cv2.Rodrigues(np.radians(degrees) * np.asarray(axis, np.float64))
+        return rotation
+
+    roll = rodrigues([0, 0, 1], 15.0)
+    for swing_axis in ([1, 0, 0], [0.6, 0.8, 0]):
+        R = rodrigues(swing_axis, 20.0) @ roll
+        np.testing.assert_allclose(geometry.optical_axis_twist_deg(R), 15.0, atol=1e-4)
+    np.testing.assert_allclose(
+        jax.jit(geometry.optical_axis_twist_deg)(jnp.asarray(rodrigues([0, 0, 1], -40.0))),
+        -40.0,
+        atol=1e-4,
+    )
+    # a swing alone has no twist
+    np.testing.assert_allclose(
+        geometry.optical_axis_twist_deg(rodrigues([1, 1, 0], 25.0)), 0.0, atol=1e-6
+    )

@@ -6,7 +6,9 @@
 Loads every frame of the scene and prints a JSON report: frame counts, image size, K, the
 valid-depth fraction, scene bounds, a cross-view depth check, where the colour edges lie
 against the depth edges (px per depth band: (0, 0) within a pixel or two when the depth is
-registered to the colour camera) and every bad file with its problem. Exit status 2 when the
+registered to the colour camera), how far the test views lie from their nearest training
+views (distance, angle, in-plane roll, depth ratio: what the augmentation must cover) and
+every bad file with its problem. Exit status 2 when the
 scene cannot be opened.
 """
 

@@ -3,7 +3,8 @@
 ``check_scene`` returns a JSON-ready dict: layout, frame counts, image size, K of the first
 frame, the valid-depth fraction, the bounds of the training scene coordinates, the cross-view
 consistency of depth + poses + intrinsics, where the colour edges lie against the depth edges
-(registration), and the bad frames.
+(registration), how far the test views lie from the training views (what the augmentation
+must cover), and the bad frames.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from pathlib import Path, PurePosixPath
 import cv2
 import numpy as np
 
+from sgl_jax import geometry
 from sgl_jax.config import DataConfig
 from sgl_jax.data.records import DataError, Frame
 from sgl_jax.data.scene import open_scene
@@ -114,6 +116,92 @@ def depth_edge_offsets(
     return offsets
 
 
+NEAREST_VIEW_SCALE = (0.05, 5.0)  # metres, degrees: the 5 cm / 5 deg pose-error scale
+
+
+def viewpoint_coverage(
+    train_cam_to_world: np.ndarray,
+    test_cam_to_world: np.ndarray,
+    test_points: Sequence[np.ndarray | None] | None = None,
+    train_K: np.ndarray | None = None,
+    image_size: tuple[int, int] | None = None,
+) -> dict | None:
+    """How far each test view lies from the training views: what augmentation must cover.
+
+    ``*_cam_to_world``: [N, 4, 4] / [M, 4, 4] poses. Each test frame is paired with the
+    training frame that minimises distance / 5 cm + angle / 5 deg (:data:`NEAREST_VIEW_SCALE`);
+    for those pairs the report gives the camera distance (cm), the relative rotation (deg) and
+    its in-plane part (|twist| about the optical axis, :func:`geometry.optical_axis_twist_deg`;
+    what the rotation augmentation reproduces), as median / p90 / max. With ``test_points``
+    (per test frame, [P, 3] world points it sees, or None), ``train_K`` [N, 3, 3] and
+    ``image_size`` (W, H) of the training frames, also the scale at which the pair sees the
+    same surface: the median of test depth / training depth over the test frame's points that
+    project into the training image (what the scale augmentation reproduces: > 1 when the test
+    view stands farther back), as p10 / median / p90 over frames. ``None`` without both splits.
+    """
+    if not len(train_cam_to_world) or not len(test_cam_to_world):
+        return None
+    train_R = np.asarray(train_cam_to_world, np.float64)[:, :3, :3]
+    train_c = np.asarray(train_cam_to_world, np.float64)[:, :3, 3]
+    metres, degrees = NEAREST_VIEW_SCALE
+    rows = []
+    for index, pose in enumerate(np.asarray(test_cam_to_world, np.float64)):
+        relative = np.einsum("nji,jk->nik", train_R, pose[:3, :3])  # test camera -> training
+        cos = np.clip((np.trace(relative, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+        angle = np.degrees(np.arccos(cos))
+        distance = np.linalg.norm(train_c - pose[:3, 3], axis=1)
+        best = int(np.argmin(distance / metres + angle / degrees))
+        twist = abs(float(geometry.optical_axis_twist_deg(relative[best])))
+        points = None if test_points is None else test_points[index]
+        scale = np.nan
+        if points is not None and len(points) and train_K is not None and image_size:
+            at_test = (np.asarray(points, np.float64) - pose[:3, 3]) @ pose[:3, :3]
+            at_train = (np.asarray(points, np.float64) - train_c[best]) @ train_R[best]
+            front = (at_test[:, 2] > 0) & (at_train[:, 2] > 0)
+            pixels = at_train[front] @ np.asarray(train_K[best], np.float64).T
+            x, y = pixels[:, 0] / pixels[:, 2], pixels[:, 1] / pixels[:, 2]
+            seen = (x >= 0) & (x < image_size[0]) & (y >= 0) & (y < image_size[1])
+            if np.any(seen):
+                scale = float(np.median(at_test[front][seen, 2] / at_train[front][seen, 2]))
+        rows.append((100.0 * distance[best], angle[best], twist, scale))
+    table = np.asarray(rows)
+
+    def spread(values: np.ndarray) -> dict:
+        return {
+            "median": float(np.median(values)),
+            "p90": float(np.percentile(values, 90)),
+            "max": float(values.max()),
+        }
+
+    scales = table[:, 3][np.isfinite(table[:, 3])]
+    return {
+        "nearest_by": f"distance / {metres * 100:g} cm + angle / {degrees:g} deg",
+        "frames": len(table),
+        "distance_cm": spread(table[:, 0]),
+        "angle_deg": spread(table[:, 1]),
+        "roll_deg": spread(table[:, 2]),
+        "depth_ratio": None
+        if not len(scales)
+        else dict(
+            zip(("p10", "median", "p90"), np.percentile(scales, [10, 50, 90]).tolist(), strict=True)
+        ),
+    }
+
+
+def _seen_points(frame: Frame, rng: np.random.Generator, count: int) -> np.ndarray | None:
+    """Up to ``count`` world points [P, 3] the frame sees: from its depth, else its SfM points."""
+    if frame.depth is not None:
+        points, valid = scene_coordinates(frame.depth, frame.K, frame.cam_to_world)
+        points = points[valid]
+    elif frame.sparse_points is not None:
+        points = np.asarray(frame.sparse_points)
+    else:
+        return None
+    if len(points) > count:
+        points = points[rng.choice(len(points), count, replace=False)]
+    return np.asarray(points, np.float64)
+
+
 _FRAME_SUFFIX = re.compile(r"^(.*?)[/_-]?frame[-_]?\d+$", re.IGNORECASE)
 
 
@@ -172,7 +260,9 @@ def check_scene(
     dense depth. ``scene_bounds`` uses up to ``points_per_frame`` random
     valid points per training frame (fixed seed). ``depth_edge_offsets_px``:
     :func:`depth_edge_offsets` of ``edge_frames`` evenly spaced training frames (``None``
-    without dense depth). ``calibration``: the 7-Scenes depth-to-colour calibration
+    without dense depth). ``test_viewpoints``: :func:`viewpoint_coverage` of the frames that
+    load, each test frame's points sampled as ``scene_bounds``' (a quarter as many).
+    ``calibration``: the 7-Scenes depth-to-colour calibration
     (``DataConfig.seven_scenes_calibration``).
     """
     scene = open_scene(
@@ -186,6 +276,8 @@ def check_scene(
     train, test = scene.split("train"), scene.split("test")
     rng = np.random.default_rng(0)
     valid_fractions, bound_points, distances = [], [], []
+    poses: dict[str, list[np.ndarray]] = {"train": [], "test": []}
+    train_K, test_points = [], []
     total = len(train) + len(test)
     with progress_bar(
         total=total, disable=not progress, desc=f"checking {name}", unit="frame"
@@ -200,6 +292,11 @@ def check_scene(
                     continue
                 if frame.depth is not None:
                     valid_fractions.append(float(np.mean(frame.depth > 0)))
+                poses[which].append(frame.cam_to_world)
+                if which == "train":
+                    train_K.append(frame.K)
+                else:
+                    test_points.append(_seen_points(frame, rng, points_per_frame // 4))
                 if which != "train":
                     continue
                 if frame.depth is not None:
@@ -240,5 +337,12 @@ def check_scene(
         else {"min": bounds.min(axis=0).tolist(), "max": bounds.max(axis=0).tolist()},
         "cross_view_depth_error_cm": float(np.median(cross) * 100.0) if len(cross) else None,
         "depth_edge_offsets_px": edges,
+        "test_viewpoints": viewpoint_coverage(
+            np.asarray(poses["train"]).reshape(-1, 4, 4),
+            np.asarray(poses["test"]).reshape(-1, 4, 4),
+            test_points,
+            np.asarray(train_K).reshape(-1, 3, 3),
+            tuple(train.image_size),
+        ),
         "bad_frames": bad,
     }
