@@ -35,7 +35,10 @@ def get_config(preset: str = "paper") -> Config:
         # are alike (7.0-7.1 cm), 0.6 gives 10.7 cm and 0.9 fails on 49 of 100 frames (with
         # crops a few patches dominate the dynamic threshold's maximum). One test view: the
         # synthetic preset's four grid views give 7.9 cm here. Stage 2 is off: 200 BA steps
-        # on the whole-frame net left its best alpha at 22.2 cm.
+        # on the whole-frame net left its best alpha at 22.2 cm, and on two 28,000-step crop
+        # nets 100 BA steps moved the test median by -0.89 and +0.15 cm (session 21). ACE's
+        # +-15 deg roll instead of DSAC*'s 30 fitted the training frames better and the test
+        # frames worse (6.8 against 5.6 cm, seed 0, session 21).
         return dataclasses.replace(
             config,
             model=ModelConfig(width=0.25, spatial_layers=4),
