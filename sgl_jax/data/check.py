@@ -197,9 +197,8 @@ def _seen_points(frame: Frame, rng: np.random.Generator, count: int) -> np.ndarr
         points = np.asarray(frame.sparse_points)
     else:
         return None
-    if len(points) > count:
-        points = points[rng.choice(len(points), count, replace=False)]
-    return np.asarray(points, np.float64)
+    points = np.asarray(points)[rng.choice(len(points), min(count, len(points)), replace=False)]
+    return points.astype(np.float64)
 
 
 _FRAME_SUFFIX = re.compile(r"^(.*?)[/_-]?frame[-_]?\d+$", re.IGNORECASE)
@@ -293,20 +292,13 @@ def check_scene(
                 if frame.depth is not None:
                     valid_fractions.append(float(np.mean(frame.depth > 0)))
                 poses[which].append(frame.cam_to_world)
-                if which == "train":
-                    train_K.append(frame.K)
-                else:
-                    test_points.append(_seen_points(frame, rng, points_per_frame // 4))
                 if which != "train":
+                    test_points.append(_seen_points(frame, rng, points_per_frame // 4))
                     continue
-                if frame.depth is not None:
-                    points, valid = scene_coordinates(frame.depth, frame.K, frame.cam_to_world)
-                    points = points[valid]
-                else:
-                    points = frame.sparse_points if frame.sparse_points is not None else None
+                train_K.append(frame.K)
+                points = _seen_points(frame, rng, points_per_frame)
                 if points is not None and len(points):
-                    take = rng.choice(len(points), min(points_per_frame, len(points)), False)
-                    bound_points.append(np.asarray(points)[take])
+                    bound_points.append(points)
     if train.has_depth:
         for a, b in progress_bar(
             neighbour_pairs(train.names, pair_gap, max_pairs),
