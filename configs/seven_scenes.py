@@ -38,7 +38,8 @@ def get_config(preset: str = "paper") -> Config:
         # on the whole-frame net left its best alpha at 22.2 cm, and on two 28,000-step crop
         # nets 100 BA steps moved the test median by -0.89 and +0.15 cm (session 21). ACE's
         # +-15 deg roll instead of DSAC*'s 30 fitted the training frames better and the test
-        # frames worse (6.8 against 5.6 cm, seed 0, session 21).
+        # frames worse (6.8 against 5.6 cm, seed 0, session 21); +-10 deg of pan and tilt
+        # moved two seeds by -0.35 / +0.43 cm, -0.14 / +0.30 deg (sessions 21-22): left off.
         return dataclasses.replace(
             config,
             model=ModelConfig(width=0.25, spatial_layers=4),
