@@ -176,6 +176,11 @@ class DataConfig:
     # image_width x image_height, so that batch_size counts crops; 0 trains on whole frames.
     crop_width: int = 0
     crop_height: int = 0
+    # Novel views (data.novel_views): > 0 adds that many renders of each training frame with
+    # depth to stage 1's frames, each from its camera moved by up to novel_view_shift_m (a
+    # uniform draw in the ball), the parallax that the image warps above cannot make.
+    novel_views: int = 0
+    novel_view_shift_m: float = 0.2
     prefetch: int = 2
     skip_bad_frames: bool = False
     cambridge_short_side: int = 480  # Cambridge images are rescaled to this short side (px)
@@ -191,6 +196,11 @@ class DataConfig:
         # (pairs are checked where used, augment.crop_size: overrides set one field at a time)
         if min(self.crop_width, self.crop_height) < 0:
             raise ValueError(f"crop size must be >= 0, got {self.crop_width}x{self.crop_height}")
+        if self.novel_views < 0 or self.novel_view_shift_m < 0:
+            raise ValueError(
+                f"novel_views and novel_view_shift_m must be >= 0, got {self.novel_views} and "
+                f"{self.novel_view_shift_m}"
+            )
 
 
 @dataclasses.dataclass(frozen=True)

@@ -39,7 +39,7 @@ from sgl_jax import bundles, checkpoint, data, keypoints, losses, model, pnp, po
 from sgl_jax import config as config_lib
 from sgl_jax import sharding as sharding_lib
 from sgl_jax.config import Config, TrainConfig
-from sgl_jax.data import pipeline, targets
+from sgl_jax.data import novel_views, pipeline, targets
 from sgl_jax.data.bundle_batches import BundleBatches
 from sgl_jax.progress import progress_bar
 
@@ -622,6 +622,14 @@ def train(
         data.drop_bad_frames(scene.split("train"), config.data), config.data.frame_cache_mb << 20
     )
 
+    # Stage 1 also samples the rendered views; the bundles of stage 2 match real frames only.
+    stage1_frames = frames
+    if config.data.novel_views:
+        stage1_frames = pipeline.CachedFrames(
+            novel_views.with_novel_views(frames, config.data, config.train.seed),
+            config.data.frame_cache_mb << 20,
+        )
+
     center = targets.mean_scene_coordinate(frames)
     params = model.init_params(jax.random.PRNGKey(config.train.seed), config.model, center)
     state = create_train_state(params, config.train)
@@ -664,7 +672,7 @@ def train(
         if step < min(tcfg.stage1_steps, stop):
             num_steps = min(tcfg.stage1_steps, stop) - step
             with pipeline.BatchIterator(
-                frames, config.data, tcfg.batch_size, tcfg.seed, start_step=step
+                stage1_frames, config.data, tcfg.batch_size, tcfg.seed, start_step=step
             ) as batches:
                 state, rates[1] = run_stage(train_step_stage1, batches, state, num_steps, 1, run)
             step += num_steps
