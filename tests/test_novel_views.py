@@ -86,6 +86,15 @@ def test_nearer_surface_hides_the_wall_and_disocclusion_has_no_target():
     assert np.all(np.isclose(kept, 1.5, atol=1e-5) | np.isclose(kept, 3.0, atol=1e-5))
 
 
+def test_pixels_without_depth_move_with_their_blocks_mean_depth():
+    """One 16x16 block, a third of it measured: the fill is the measured pixels' mean."""
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(1.0, 4.0, (16, 16)).astype(np.float32)
+    measured = rng.uniform(size=(16, 16)) < 0.3
+    fill = novel_views._coarse_fill(np.where(measured, depth, 0), measured)
+    np.testing.assert_allclose(fill, depth[measured].mean(), rtol=1e-5)
+
+
 def test_frame_without_depth_is_refused():
     frame = dataclasses.replace(_plane_frame(), depth=None)
     with pytest.raises(ValueError, match="needs a frame with depth"):

@@ -50,8 +50,9 @@ def _coarse_fill(depth: np.ndarray, measured: np.ndarray) -> np.ndarray:
     blocks without any measurement take the frame's median depth."""
     height, width = depth.shape
     size = (max(1, width // 16), max(1, height // 16))
-    total = cv2.resize(np.where(measured, depth, 0).astype(np.float32), size, cv2.INTER_AREA)
-    count = cv2.resize(measured.astype(np.float32), size, cv2.INTER_AREA)
+    area = cv2.INTER_AREA
+    total = cv2.resize(np.where(measured, depth, 0).astype(np.float32), size, interpolation=area)
+    count = cv2.resize(measured.astype(np.float32), size, interpolation=area)
     median = np.median(depth[measured]) if measured.any() else 1.0
     coarse = np.where(count > 0, total / np.maximum(count, 1e-6), median).astype(np.float32)
     return cv2.resize(coarse, (width, height), interpolation=cv2.INTER_LINEAR)
