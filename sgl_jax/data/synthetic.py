@@ -156,7 +156,10 @@ def _texture(rng: np.random.Generator, rows: int, cols: int, tpm: float, poor: b
     for cell_m, amplitude in ((0.6, 50.0), (0.15, 40.0), (0.04, 30.0)):
         cell = max(cell_m * tpm, 1.0)
         grid = rng.uniform(-1, 1, size=(int(rows / cell) + 2, int(cols / cell) + 2, 3))
-        texture += amplitude * cv2.resize(grid.astype(np.float32), (cols, rows), cv2.INTER_CUBIC)
+        # Bilinear, as every measured scene was made: cv2.INTER_CUBIC stood here in cv2.resize's
+        # third place, which is dst, so OpenCV had used its default, INTER_LINEAR.
+        noise = cv2.resize(grid.astype(np.float32), (cols, rows), interpolation=cv2.INTER_LINEAR)
+        texture += amplitude * noise
     area_m2 = rows * cols / tpm**2
     for _ in range(int(25 * area_m2) + 3):
         color = tuple(float(c) for c in rng.uniform(0, 255, size=3))
