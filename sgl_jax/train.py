@@ -623,12 +623,7 @@ def train(
     )
 
     # Stage 1 also samples the rendered views; the bundles of stage 2 match real frames only.
-    stage1_frames = frames
-    if config.data.novel_views:
-        stage1_frames = pipeline.CachedFrames(
-            novel_views.with_novel_views(frames, config.data, config.train.seed),
-            config.data.frame_cache_mb << 20,
-        )
+    stage1_frames = novel_views.with_novel_views(frames, config.data, config.train.seed)
 
     center = targets.mean_scene_coordinate(frames)
     params = model.init_params(jax.random.PRNGKey(config.train.seed), config.model, center)

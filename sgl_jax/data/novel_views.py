@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from sgl_jax.config import DataConfig
+from sgl_jax.data.pipeline import CachedFrames
 from sgl_jax.data.records import Frame, FrameList
 from sgl_jax.geometry import PIXEL_CENTER_OFFSET
 
@@ -136,8 +137,9 @@ def with_novel_views(frames: FrameList, config: DataConfig, seed: int) -> FrameL
 
     View ``k`` of frame ``i`` (index ``len(frames) + i * views + k``, name ``"<name>+view<k>"``)
     is :func:`render_moved_camera` with a shift from :func:`sample_shifts` (``seed``), rendered
-    when it is loaded. Without depth, or with ``novel_views == 0``, ``frames`` comes back as is.
-    ``frames`` may be any frame list (a :class:`FrameList` or a cache over one).
+    when first loaded and then cached (``config.frame_cache_mb``). Without depth, or with
+    ``novel_views == 0``, ``frames`` comes back as is. ``frames`` may be any frame list (a
+    :class:`FrameList` or a cache over one).
     """
     views = config.novel_views
     if views == 0 or not frames.has_depth:
@@ -150,17 +152,23 @@ def with_novel_views(frames: FrameList, config: DataConfig, seed: int) -> FrameL
     names = list(frames.names) + [f"{name}+view{k}" for name in frames.names for k in range(views)]
     intrinsics = np.stack([frames.K(i) for i in range(count)])
 
-    def load(index: int) -> Frame:
-        if index < count:
-            return frames[index]
-        source, k = divmod(index - count, views)
-        return render_moved_camera(frames[source], shifts[source, k], names[index])
+    render_intrinsics = np.repeat(intrinsics, views, axis=0)
 
+    def render(index: int) -> Frame:
+        source, k = divmod(index, views)
+        return render_moved_camera(frames[source], shifts[source, k], names[count + index])
+
+    # Renders are kept in a cache of their own: ``frames`` (usually a cache already) keeps the
+    # real ones, so neither budget counts a frame twice.
+    renders = CachedFrames(
+        FrameList(names[count:], moved, render_intrinsics, render, frames.image_size, True),
+        config.frame_cache_mb << 20,
+    )
     return FrameList(
         names,
         np.concatenate([frames.cam_to_world, moved]),
-        np.concatenate([intrinsics, np.repeat(intrinsics, views, axis=0)]),
-        load,
+        np.concatenate([intrinsics, render_intrinsics]),
+        lambda index: frames[index] if index < count else renders[index - count],
         frames.image_size,
         frames.has_depth,
     )
