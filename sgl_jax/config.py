@@ -179,8 +179,11 @@ class DataConfig:
     # Novel views (data.novel_views): > 0 adds that many renders of each training frame with
     # depth to stage 1's frames, each from its camera moved by up to novel_view_shift_m (a
     # uniform draw in the ball), the parallax that the image warps above cannot make.
+    # novel_view_share is the renders' share of stage 1's examples: each real frame appears
+    # novel_views * (1 - share) / share times per epoch, which must be a whole number.
     novel_views: int = 0
     novel_view_shift_m: float = 0.2
+    novel_view_share: float = 0.5
     prefetch: int = 2
     skip_bad_frames: bool = False
     cambridge_short_side: int = 480  # Cambridge images are rescaled to this short side (px)
@@ -201,6 +204,8 @@ class DataConfig:
                 f"novel_views and novel_view_shift_m must be >= 0, got {self.novel_views} and "
                 f"{self.novel_view_shift_m}"
             )
+        if not 0.0 < self.novel_view_share < 1.0:
+            raise ValueError(f"novel_view_share must be in (0, 1), got {self.novel_view_share}")
 
 
 @dataclasses.dataclass(frozen=True)

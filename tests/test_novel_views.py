@@ -9,7 +9,7 @@ import pytest
 
 from sgl_jax import train
 from sgl_jax.config import DataConfig
-from sgl_jax.data import novel_views, open_scene, targets
+from sgl_jax.data import novel_views, open_scene, pipeline, targets
 from sgl_jax.data.records import Frame, FrameList
 
 from helpers import tiny_config
@@ -119,7 +119,7 @@ def _frame_list(count: int, has_depth: bool = True) -> FrameList:
 
 def test_frame_list_appends_seeded_views_with_their_poses():
     frames = _frame_list(3)
-    config = DataConfig(novel_views=2, novel_view_shift_m=0.15)
+    config = DataConfig(novel_views=2, novel_view_shift_m=0.15, novel_view_share=2 / 3)
     views = novel_views.with_novel_views(frames, config, seed=7)
     assert len(views) == 9
     assert views.names[:3] == frames.names
@@ -136,6 +136,28 @@ def test_frame_list_appends_seeded_views_with_their_poses():
     expected = novel_views.render_moved_camera(frames[2], shifts[2, 1])
     np.testing.assert_array_equal(views[8].depth, expected.depth)
     assert views[8].name == "f2+view1"
+
+
+def test_share_repeats_the_real_frames_in_every_epoch():
+    frames = _frame_list(3)
+    config = DataConfig(novel_views=1, novel_view_shift_m=0.15, novel_view_share=0.25)
+    views = novel_views.with_novel_views(frames, config, seed=7)
+    assert views.names == frames.names * 3 + ["f0+view0", "f1+view0", "f2+view0"]
+    for index in (0, 4, 8):  # frame 1, 0 and 2 in the repeats
+        np.testing.assert_array_equal(views[index].image, frames[index % 3].image)
+        np.testing.assert_allclose(views.cam_to_world[index], frames.cam_to_world[index % 3])
+    shifts = novel_views.sample_shifts(3, 1, 0.15, seed=7)
+    np.testing.assert_array_equal(
+        views[10].depth, novel_views.render_moved_camera(frames[1], shifts[1, 0]).depth
+    )
+    # one epoch of the sampler: a quarter of the examples are renders
+    epoch = np.concatenate([pipeline.batch_indices(len(views), 4, 0, step) for step in range(3)])
+    assert np.mean(epoch >= 9) == 0.25
+    assert novel_views.real_repeats(2, 0.5) == 2
+    with pytest.raises(ValueError, match="0.5, 0.3333, 0.25"):
+        novel_views.with_novel_views(frames, DataConfig(novel_views=1, novel_view_share=0.3), 0)
+    with pytest.raises(ValueError, match="novel_view_share"):
+        DataConfig(novel_view_share=1.0)
 
 
 def test_no_views_or_no_depth_leaves_the_list_as_it_is():

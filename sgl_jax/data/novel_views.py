@@ -132,11 +132,28 @@ def sample_shifts(count: int, views: int, radius_m: float, seed: int) -> np.ndar
     return direction * radius
 
 
-def with_novel_views(frames: FrameList, config: DataConfig, seed: int) -> FrameList:
-    """``frames`` followed by ``config.novel_views`` rendered views of each frame.
+def real_repeats(views: int, share: float) -> int:
+    """How often each real frame appears per epoch so that ``views`` renders of it make
+    ``share`` of the examples: ``views * (1 - share) / share``, which must be a whole number."""
+    repeats = views * (1.0 - share) / share
+    if repeats < 0.5 or abs(repeats - round(repeats)) > 1e-3 * max(1.0, repeats):
+        feasible = [views / (views + k) for k in range(1, 5)]
+        raise ValueError(
+            f"novel_view_share {share} with novel_views {views} would repeat each real frame "
+            f"{repeats:.3g} times; a whole number needs a share of "
+            + ", ".join(f"{option:.4g}" for option in feasible)
+            + ", ..."
+        )
+    return int(round(repeats))
 
-    View ``k`` of frame ``i`` (index ``len(frames) + i * views + k``, name ``"<name>+view<k>"``)
-    is :func:`render_moved_camera` with a shift from :func:`sample_shifts` (``seed``), rendered
+
+def with_novel_views(frames: FrameList, config: DataConfig, seed: int) -> FrameList:
+    """``frames`` repeated :func:`real_repeats` times, then ``config.novel_views`` rendered
+    views of each frame, so that renders make ``config.novel_view_share`` of an epoch.
+
+    With ``R`` repeats, index ``r * len(frames) + i`` is real frame ``i``; view ``k`` of frame
+    ``i`` (index ``R * len(frames) + i * views + k``, name ``"<name>+view<k>"``) is
+    :func:`render_moved_camera` with a shift from :func:`sample_shifts` (``seed``), rendered
     when first loaded and then cached (``config.frame_cache_mb``). Without depth, or with
     ``novel_views == 0``, ``frames`` comes back as is. ``frames`` may be any frame list (a
     :class:`FrameList` or a cache over one).
@@ -144,31 +161,32 @@ def with_novel_views(frames: FrameList, config: DataConfig, seed: int) -> FrameL
     views = config.novel_views
     if views == 0 or not frames.has_depth:
         return frames
+    repeats = real_repeats(views, config.novel_view_share)
     count = len(frames)
     shifts = sample_shifts(count, views, config.novel_view_shift_m, seed)
     moved = np.repeat(frames.cam_to_world, views, axis=0)
     rotations = moved[:, :3, :3]
     moved[:, :3, 3] += np.einsum("nij,nj->ni", rotations, shifts.reshape(-1, 3))
-    names = list(frames.names) + [f"{name}+view{k}" for name in frames.names for k in range(views)]
+    render_names = [f"{name}+view{k}" for name in frames.names for k in range(views)]
     intrinsics = np.stack([frames.K(i) for i in range(count)])
-
     render_intrinsics = np.repeat(intrinsics, views, axis=0)
 
     def render(index: int) -> Frame:
         source, k = divmod(index, views)
-        return render_moved_camera(frames[source], shifts[source, k], names[count + index])
+        return render_moved_camera(frames[source], shifts[source, k], render_names[index])
 
     # Renders are kept in a cache of their own: ``frames`` (usually a cache already) keeps the
     # real ones, so neither budget counts a frame twice.
     renders = CachedFrames(
-        FrameList(names[count:], moved, render_intrinsics, render, frames.image_size, True),
+        FrameList(render_names, moved, render_intrinsics, render, frames.image_size, True),
         config.frame_cache_mb << 20,
     )
+    num_real = repeats * count
     return FrameList(
-        names,
-        np.concatenate([frames.cam_to_world, moved]),
-        np.concatenate([intrinsics, render_intrinsics]),
-        lambda index: frames[index] if index < count else renders[index - count],
+        list(frames.names) * repeats + render_names,
+        np.concatenate([np.tile(frames.cam_to_world, (repeats, 1, 1)), moved]),
+        np.concatenate([np.tile(intrinsics, (repeats, 1, 1)), render_intrinsics]),
+        lambda index: frames[index % count] if index < num_real else renders[index - num_real],
         frames.image_size,
         frames.has_depth,
     )
