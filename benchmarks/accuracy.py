@@ -4,7 +4,8 @@ One experiment = one training run and its measurement, always the same way, so t
 ``docs/ACCURACY.md`` compare: train (``sgl_jax.train.train``, the code ``bin/train`` runs, with
 ``train.eval_every`` rows in ``metrics.jsonl``), then on the test split an alpha sweep
 (``evaluate.sweep_alpha``, median cm / deg, % within 5 cm / 5 deg and 2 cm / 2 deg, failures)
-and the kept points' errors per alpha (``diagnose.kept_point_curve``), and on every
+and the kept points' errors per alpha (``diagnose.kept_point_curve``), the test error by
+distance to the nearest training view (``evaluate.error_by_view_distance``), and on every
 ``--diagnose-every``-th training and test frame the pose-error split of
 ``diagnose.diagnose_frames`` (``bin/eval --diagnose``). Writes
 ``benchmarks/results/accuracy/RUN.json`` with the command, commit, CPU and wall times.
@@ -109,6 +110,8 @@ def run(args: argparse.Namespace) -> dict:
         for split in ("train", "test")
     }
     at_alpha = next(r for r in sweep["results"] if r["alpha"] == preset_alpha)
+    train_poses = scene.split("train").cam_to_world
+    by_distance = evaluate.error_by_view_distance(at_alpha, train_poses)
     probes = _probes(args, params, config) if args.probes else None
     return {
         "name": args.name,
@@ -124,6 +127,7 @@ def run(args: argparse.Namespace) -> dict:
         "stage1_end": _last_train_row(workdir, 1),
         "alpha": preset_alpha,
         "test": at_alpha["summary"],
+        "by_view_distance": by_distance,
         "sweep": [{"alpha": r["alpha"], **r["summary"]} for r in sweep["results"]],
         "kept_points": kept,
         "diagnose": diagnoses,

@@ -66,7 +66,7 @@ import numpy as np
 from sgl_jax import api, checkpoint, keypoints, metrics, model, pnp
 from sgl_jax import config as config_lib
 from sgl_jax.config import Config
-from sgl_jax.data import pipeline
+from sgl_jax.data import check, pipeline
 from sgl_jax.model import SGLParams
 from sgl_jax.progress import progress_bar
 
@@ -401,6 +401,22 @@ def evaluate_scene(
     )
     scene = _scene_name(scene_or_frames, name)
     return scene_result(scene, alpha, records[0], skipped, elapsed, config, batch_size)
+
+
+def error_by_view_distance(result: dict, train_cam_to_world: np.ndarray, bins: int = 5) -> dict:
+    """:func:`metrics.error_by_distance` of ``result``'s frames (an :func:`evaluate_scene`
+    dict), each at its camera distance to the nearest training view
+    (``data.check.nearest_views``; ``train_cam_to_world`` [N, 4, 4]). Where the error grows
+    with that distance, the points extrapolate badly to new camera positions."""
+    frames = result["frames"]
+    test = np.stack([np.asarray(r["gt_cam_to_world"], np.float64) for r in frames])
+    _, distance_m, _ = check.nearest_views(train_cam_to_world, test)
+    return metrics.error_by_distance(
+        100.0 * distance_m,
+        [r["translation_error_cm"] for r in frames],
+        [r["rotation_error_deg"] for r in frames],
+        bins,
+    )
 
 
 def sweep_alpha(

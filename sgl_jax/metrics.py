@@ -129,6 +129,76 @@ def summarize(
     return summary
 
 
+def rank_correlation(a: Sequence[float], b: Sequence[float]) -> float:
+    """Spearman's rank correlation of ``a`` and ``b`` [N] (ties share their mean rank; an
+    infinite error, a failure, ranks last)."""
+
+    def ranks(values: np.ndarray) -> np.ndarray:
+        order = np.argsort(values, kind="stable")
+        first = np.empty(len(values))
+        first[order] = np.arange(len(values))
+        _, tie, count = np.unique(values, return_inverse=True, return_counts=True)
+        return (np.bincount(tie, weights=first) / count)[tie]
+
+    ra = ranks(np.asarray(a, np.float64).reshape(-1))
+    rb = ranks(np.asarray(b, np.float64).reshape(-1))
+    if ra.shape != rb.shape or len(ra) < 2:
+        raise ValueError(f"need two sequences of one length >= 2, got {ra.shape} and {rb.shape}")
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def error_by_distance(
+    distance_cm: Sequence[float],
+    translation_cm: Sequence[float],
+    rotation_deg: Sequence[float],
+    bins: int = 5,
+) -> dict:
+    """The test error against each frame's distance to its nearest training view.
+
+    ``distance_cm``, ``translation_cm``, ``rotation_deg``: [N] per test frame (a failure's
+    errors infinite). The frames are sorted by distance and split into ``bins`` groups of
+    (nearly) equal size; each row gives its ``frames``, ``distance_cm`` (min / median / max)
+    and median errors. ``spearman``: :func:`rank_correlation` of distance and translation error.
+    """
+    distance = np.asarray(distance_cm, np.float64).reshape(-1)
+    t = np.asarray(translation_cm, np.float64).reshape(-1)
+    r = np.asarray(rotation_deg, np.float64).reshape(-1)
+    if not (distance.shape == t.shape == r.shape) or len(distance) < bins:
+        raise ValueError(f"need {bins} or more frames with one distance and error each")
+    rows = []
+    for group in np.array_split(np.argsort(distance, kind="stable"), bins):
+        rows.append(
+            {
+                "frames": len(group),
+                "distance_cm": [
+                    float(np.min(distance[group])),
+                    float(np.median(distance[group])),
+                    float(np.max(distance[group])),
+                ],
+                "median_translation_cm": float(np.median(t[group])),
+                "median_rotation_deg": float(np.median(r[group])),
+            }
+        )
+    return {"spearman": rank_correlation(distance, t), "bins": rows}
+
+
+def format_error_by_distance(name: str, table: dict) -> str:
+    """A short Markdown table of :func:`error_by_distance`."""
+    lines = [
+        f"{name}: test error by distance to the nearest training view "
+        f"(Spearman {table['spearman']:.2f} between distance and cm)",
+        "| frames | distance cm (min / median / max) | median cm | median deg |",
+        "|---:|---|---:|---:|",
+    ]
+    for row in table["bins"]:
+        low, mid, high = row["distance_cm"]
+        lines.append(
+            f"| {row['frames']} | {low:.1f} / {mid:.1f} / {high:.1f} | "
+            f"{row['median_translation_cm']:.2f} | {row['median_rotation_deg']:.2f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def format_cell(t_cm: float | None, r_deg: float | None) -> str:
     """A table cell "translation cm, rotation deg" ("-" for a failure or no number)."""
     if t_cm is None or r_deg is None or not (math.isfinite(t_cm) and math.isfinite(r_deg)):

@@ -7,11 +7,13 @@ import cv2
 import numpy as np
 import pytest
 
+from sgl_jax import metrics
 from sgl_jax.config import DataConfig
 from sgl_jax.data import DataError, check_scene, find_scene, open_scene, seven_scenes
 from sgl_jax.data.check import (
     cross_view_distances,
     depth_edge_offsets,
+    nearest_views,
     neighbour_pairs,
     sequence_of,
     viewpoint_coverage,
@@ -400,6 +402,26 @@ def test_real_redkitchen_depth_needs_the_baseline_calibration(shared_7scenes):
     near, middle, far = (o["dx"] for o in offsets["none"])
     assert near <= -8 and near < middle < 0 and near < far < 0
     assert all(abs(o["dx"]) <= 2 and abs(o["dy"]) <= 2 for o in offsets["baseline"])
+
+
+def test_nearest_views_match_a_loop_over_pose_errors():
+    rng = np.random.default_rng(3)
+
+    def poses(count):
+        out = np.tile(np.eye(4), (count, 1, 1))
+        for pose in out:
+            pose[:3, :3] = cv2.Rodrigues(rng.normal(scale=0.5, size=3))[0]
+            pose[:3, 3] = rng.normal(scale=0.3, size=3)
+        return out
+
+    train, test = poses(12), poses(5)
+    best, distance, angle = nearest_views(train, test)
+    for m, pose in enumerate(test):
+        errors = np.array([metrics.pose_errors(t, pose) for t in train])  # (cm, deg)
+        score = errors[:, 0] / 5.0 + errors[:, 1] / 5.0
+        assert best[m] == np.argmin(score)
+        np.testing.assert_allclose(distance[m] * 100.0, errors[best[m], 0], rtol=1e-9)
+        np.testing.assert_allclose(angle[m], errors[best[m], 1], rtol=1e-6)  # float32 there
 
 
 def test_viewpoint_coverage_measures_distance_roll_and_scale():

@@ -372,11 +372,17 @@ def test_bin_eval_end_to_end(workdir, data_root, tmp_path, capsys):
     assert "| tiny |" in printed
 
     assert main(args + ["--alpha", "0.8", "--diagnose", "--diagnose-every", "2"]) == 0
-    assert "perfect confidence" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "perfect confidence" in printed and "distance to the nearest training view" in printed
     diagnosis = json.loads((tmp_path / "tiny_diagnosis_test.json").read_text())
     assert diagnosis["alpha"] == 0.8 and len(diagnosis["frames"]) == 3  # frames 0, 2, 4
     single = json.loads(out.read_text())
     assert set(single["summary"]) == SUMMARY_KEYS and single["alpha"] == 0.8
+    by_distance = single["by_view_distance"]
+    assert by_distance["alpha"] == 0.8 and len(by_distance["bins"]) == 5
+    assert sum(row["frames"] for row in by_distance["bins"]) == TINY.test_frames
+    lows = [row["distance_cm"][0] for row in by_distance["bins"]]
+    assert lows == sorted(lows)
     merged = tmp_path / "merged.md"
     assert main(["--merge", str(out), "--table", str(merged)]) == 0
     assert merged.read_text().count("| tiny |") == 1

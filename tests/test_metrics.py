@@ -82,6 +82,32 @@ def test_summary_median_is_infinite_when_most_frames_fail():
         metrics.summarize([1.0], [1.0, 2.0], [True], 1.0)
 
 
+def test_rank_correlation_hand_computed():
+    # ranks [1, 2.5, 2.5, 4] and [1, 3, 2, 4]: covariance 4.5 over sqrt(4.5 * 5)
+    assert metrics.rank_correlation([1, 2, 2, 3], [1, 3, 2, 4]) == pytest.approx(3 / math.sqrt(10))
+    # a failure (infinite error) ranks last: ranks [0, 1, 2] and [0, 2, 1]
+    assert metrics.rank_correlation([1, 2, 3], [5, math.inf, 7]) == pytest.approx(0.5)
+    assert metrics.rank_correlation([3, 1, 2], [30, 10, 20]) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="one length"):
+        metrics.rank_correlation([1, 2], [1, 2, 3])
+
+
+def test_error_by_distance_groups_frames_by_distance():
+    distance = [5.0, 1.0, 4.0, 2.0, 3.0, 6.0]
+    translation = [50.0, 10.0, 40.0, 20.0, 30.0, math.inf]  # the farthest frame failed
+    rotation = [5.0, 1.0, 4.0, 2.0, 3.0, math.inf]
+    table = metrics.error_by_distance(distance, translation, rotation, bins=3)
+    assert [row["frames"] for row in table["bins"]] == [2, 2, 2]
+    assert [row["distance_cm"] for row in table["bins"]] == [[1, 1.5, 2], [3, 3.5, 4], [5, 5.5, 6]]
+    assert [row["median_translation_cm"] for row in table["bins"]] == [15.0, 35.0, math.inf]
+    assert [row["median_rotation_deg"] for row in table["bins"]] == [1.5, 3.5, math.inf]
+    assert table["spearman"] == pytest.approx(1.0)
+    printed = metrics.format_error_by_distance("room", table)
+    assert "Spearman 1.00" in printed and "| 2 | 3.0 / 3.5 / 4.0 | 35.00 | 3.50 |" in printed
+    with pytest.raises(ValueError, match="3 or more frames"):
+        metrics.error_by_distance([1.0, 2.0], [1.0, 2.0], [1.0, 2.0], bins=3)
+
+
 def test_paper_key_aliases():
     assert metrics.paper_key("chess") == "chess"
     assert metrics.paper_key("data/7scenes/redkitchen/") == "kitchen"

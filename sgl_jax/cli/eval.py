@@ -16,7 +16,10 @@ and written to --table (default: beside the first JSON, table.md). A test frame 
 loaded is a failure of that frame (--skip-bad-frames: left out); both are named. --baseline
 sift adds the classical pipeline's row per scene (SIFT + depth or SfM points + PnP,
 sgl_jax.baseline); its JSON goes beside SGL's as <scene>_sift.json, or without --workdir to
---json or runs/baseline/<scene>_sift.json. Exit status 2 on bad input.
+--json or runs/baseline/<scene>_sift.json. Each scene also gets its test error by camera
+distance to the nearest training view (five equal groups of frames, printed and stored as the
+JSON's "by_view_distance"): where it grows with the distance, the model extrapolates badly.
+Exit status 2 on bad input.
 """
 
 from __future__ import annotations
@@ -28,6 +31,8 @@ from sgl_jax import baseline, diagnose, evaluate, metrics
 from sgl_jax import config as config_lib
 from sgl_jax.cli import common
 from sgl_jax.data.pgt import add_poses_argument
+
+VIEW_DISTANCE_BINS = 5  # test frames in five equal groups by distance to the training views
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -114,18 +119,21 @@ def evaluate_one(args, scene_name, workdir):
     else:
         output = evaluate.evaluate_scene(params, frames, config, alpha=args.alpha, **common)
         results = [output]
+    shown = next((r for r in results if r["alpha"] == config.selection.alpha), results[0])
+    by_distance = _add_error_by_view_distance(output, shown, scene)
     default = Path(workdir) / "eval" / f"{Path(scene_name).name}.json"
     path = Path(args.json) if args.json else default
     evaluate.write_json(output, path)
     print(f"{scene_name}: wrote {path}")
     if args.alpha_sweep:
         print(diagnose.format_kept_points(scene_name, output["kept_points"]), end="")
+    if by_distance is not None:
+        print(metrics.format_error_by_distance(scene_name, by_distance), end="")
     evaluate.print_bad_frames(results[0], scene_name)
     if args.figures:
         figure_dir = Path(args.figures)
         if args.alpha_sweep:
             print(f"  {evaluate.write_sweep_figure(output, figure_dir)}")
-        shown = next((r for r in results if r["alpha"] == config.selection.alpha), results[0])
         for figure in evaluate.write_figures(shown, frames, params, config, figure_dir):
             print(f"  {figure}")
     if args.diagnose:
@@ -145,6 +153,17 @@ def evaluate_one(args, scene_name, workdir):
     return results, path, config
 
 
+def _add_error_by_view_distance(output: dict, result: dict, scene) -> dict | None:
+    """``result``'s error by distance to the nearest training view, stored in ``output`` as
+    ``by_view_distance``; None (nothing stored) without training poses or enough frames."""
+    train_poses = scene.split("train").cam_to_world
+    if not len(train_poses) or len(result["frames"]) < VIEW_DISTANCE_BINS:
+        return None
+    by_distance = evaluate.error_by_view_distance(result, train_poses, VIEW_DISTANCE_BINS)
+    output["by_view_distance"] = {"alpha": result["alpha"], **by_distance}
+    return by_distance
+
+
 def baseline_one(args, scene_name, config, sgl_path):
     """The classical pipeline's result on one scene, written beside SGL's JSON (or alone)."""
     scene, _ = evaluate.open_test_frames(
@@ -158,6 +177,7 @@ def baseline_one(args, scene_name, config, sgl_path):
         name=scene_name,
         progress=not args.quiet,
     )
+    by_distance = _add_error_by_view_distance(result, result, scene)
     stem = Path(scene_name).name
     if sgl_path is not None:
         path = sgl_path.with_name(f"{sgl_path.stem}_{args.baseline}.json")
@@ -165,6 +185,10 @@ def baseline_one(args, scene_name, config, sgl_path):
         path = Path(args.json or Path("runs") / "baseline" / f"{stem}_{args.baseline}.json")
     evaluate.write_json(result, path)
     print(f"{scene_name}: wrote {path} ({args.baseline} baseline)")
+    if by_distance is not None:
+        print(
+            metrics.format_error_by_distance(f"{scene_name} ({args.baseline})", by_distance), end=""
+        )
     evaluate.print_bad_frames(result, scene_name)
     if args.figures:
         for figure in evaluate.write_figures(result, [], None, config, args.figures):

@@ -119,6 +119,26 @@ def depth_edge_offsets(
 NEAREST_VIEW_SCALE = (0.05, 5.0)  # metres, degrees: the 5 cm / 5 deg pose-error scale
 
 
+def nearest_views(
+    train_cam_to_world: np.ndarray, test_cam_to_world: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each test view's nearest training view, by distance / 5 cm + angle / 5 deg.
+
+    ``*_cam_to_world``: [N, 4, 4] / [M, 4, 4] poses. Returns the training index [M] int, the
+    camera distance [M] (metres) and the relative rotation [M] (degrees) of each pair.
+    """
+    train = np.asarray(train_cam_to_world, np.float64)
+    test = np.asarray(test_cam_to_world, np.float64)
+    trace = np.einsum("nij,mij->mn", train[:, :3, :3], test[:, :3, :3])  # tr(R_train^T R_test)
+    cos = np.clip((trace - 1.0) / 2.0, -1.0, 1.0)
+    angle = np.degrees(np.arccos(cos))
+    distance = np.linalg.norm(train[None, :, :3, 3] - test[:, None, :3, 3], axis=-1)
+    metres, degrees = NEAREST_VIEW_SCALE
+    best = np.argmin(distance / metres + angle / degrees, axis=1)
+    rows = np.arange(len(test))
+    return best, distance[rows, best], angle[rows, best]
+
+
 def viewpoint_coverage(
     train_cam_to_world: np.ndarray,
     test_cam_to_world: np.ndarray,
@@ -144,14 +164,12 @@ def viewpoint_coverage(
     train_R = np.asarray(train_cam_to_world, np.float64)[:, :3, :3]
     train_c = np.asarray(train_cam_to_world, np.float64)[:, :3, 3]
     metres, degrees = NEAREST_VIEW_SCALE
+    nearest, distances, angles = nearest_views(train_cam_to_world, test_cam_to_world)
     rows = []
     for index, pose in enumerate(np.asarray(test_cam_to_world, np.float64)):
-        relative = np.einsum("nji,jk->nik", train_R, pose[:3, :3])  # test camera -> training
-        cos = np.clip((np.trace(relative, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
-        angle = np.degrees(np.arccos(cos))
-        distance = np.linalg.norm(train_c - pose[:3, 3], axis=1)
-        best = int(np.argmin(distance / metres + angle / degrees))
-        twist = abs(float(geometry.optical_axis_twist_deg(relative[best])))
+        best = int(nearest[index])
+        relative = train_R[best].T @ pose[:3, :3]  # test camera -> training
+        twist = abs(float(geometry.optical_axis_twist_deg(relative)))
         points = None if test_points is None else test_points[index]
         scale = np.nan
         if points is not None and len(points) and train_K is not None and image_size:
@@ -163,7 +181,7 @@ def viewpoint_coverage(
             seen = (x >= 0) & (x < image_size[0]) & (y >= 0) & (y < image_size[1])
             if np.any(seen):
                 scale = float(np.median(at_test[front][seen, 2] / at_train[front][seen, 2]))
-        rows.append((100.0 * distance[best], angle[best], twist, scale))
+        rows.append((100.0 * distances[index], angles[index], twist, scale))
     table = np.asarray(rows)
 
     def spread(values: np.ndarray) -> dict:
