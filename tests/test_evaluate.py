@@ -62,6 +62,24 @@ def _config(**pnp):
     return Config(data=TINY_DATA, pnp=dataclasses.replace(PnPConfig(), **pnp))
 
 
+def test_error_by_view_distance_pairs_each_frame_with_its_nearest_training_view():
+    # Training cameras at x = 0, 1, 2 m (one pose missing); test cameras 0.1-0.5 m beside them.
+    train = np.tile(np.eye(4), (4, 1, 1))
+    train[:3, 0, 3] = [0.0, 1.0, 2.0]
+    train[3] = np.nan
+    offsets = [0.3, 0.1, 0.5, 0.2, 0.4]
+    frames = []
+    for k, offset in enumerate(offsets):
+        gt = np.eye(4)
+        gt[:3, 3] = [k % 3, offset, 0.0]
+        frames.append({"gt_cam_to_world": gt, "translation_error_cm": 10.0 * offset})
+        frames[-1]["rotation_error_deg"] = offset
+    table = evaluate.error_by_view_distance({"frames": frames}, train)
+    assert [row["distance_cm"][1] for row in table["bins"]] == pytest.approx([10, 20, 30, 40, 50])
+    assert [row["median_translation_cm"] for row in table["bins"]] == pytest.approx([1, 2, 3, 4, 5])
+    assert table["spearman"] == pytest.approx(1.0)
+
+
 def test_padded_last_batch_matches_unbatched_predict(params, frames):
     config = _config()
     before = evaluate._localize._cache_size()
