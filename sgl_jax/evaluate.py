@@ -410,9 +410,7 @@ def error_by_view_distance(result: dict, train_cam_to_world: np.ndarray, bins: i
     with that distance, the points extrapolate badly to new camera positions."""
     frames = result["frames"]
     test = np.stack([np.asarray(r["gt_cam_to_world"], np.float64) for r in frames])
-    train = np.asarray(train_cam_to_world, np.float64)
-    train = train[np.isfinite(train).all(axis=(1, 2))]  # a pose the dataset could not give
-    _, distance_m, _ = check.nearest_views(train, test)
+    _, distance_m, _ = check.nearest_views(train_cam_to_world, test)
     return metrics.error_by_distance(
         100.0 * distance_m,
         [r["translation_error_cm"] for r in frames],

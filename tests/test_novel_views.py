@@ -143,7 +143,7 @@ def test_share_repeats_the_real_frames_in_every_epoch():
     config = DataConfig(novel_views=1, novel_view_shift_m=0.15, novel_view_share=0.25)
     views = novel_views.with_novel_views(frames, config, seed=7)
     assert views.names == frames.names * 3 + ["f0+view0", "f1+view0", "f2+view0"]
-    for index in (0, 4, 8):  # frame 1, 0 and 2 in the repeats
+    for index in (0, 4, 8):  # frame 0, 1 and 2 in the first, second and third repeat
         np.testing.assert_array_equal(views[index].image, frames[index % 3].image)
         np.testing.assert_allclose(views.cam_to_world[index], frames.cam_to_world[index % 3])
     shifts = novel_views.sample_shifts(3, 1, 0.15, seed=7)

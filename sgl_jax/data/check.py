@@ -124,7 +124,8 @@ def nearest_views(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each test view's nearest training view, by distance / 5 cm + angle / 5 deg.
 
-    ``*_cam_to_world``: [N, 4, 4] / [M, 4, 4] poses. Returns the training index [M] int, the
+    ``*_cam_to_world``: [N, 4, 4] / [M, 4, 4] poses; a training pose that is not finite (one
+    the dataset could not give) is never chosen. Returns the training index [M] int, the
     camera distance [M] (metres) and the relative rotation [M] (degrees) of each pair.
     """
     train = np.asarray(train_cam_to_world, np.float64)
@@ -134,7 +135,10 @@ def nearest_views(
     angle = np.degrees(np.arccos(cos))
     distance = np.linalg.norm(train[None, :, :3, 3] - test[:, None, :3, 3], axis=-1)
     metres, degrees = NEAREST_VIEW_SCALE
-    best = np.argmin(distance / metres + angle / degrees, axis=1)
+    score = np.where(
+        np.isfinite(train).all(axis=(1, 2)), distance / metres + angle / degrees, np.inf
+    )
+    best = np.argmin(score, axis=1)
     rows = np.arange(len(test))
     return best, distance[rows, best], angle[rows, best]
 
