@@ -9,6 +9,7 @@ distance to the nearest training view (``evaluate.error_by_view_distance``), and
 ``--diagnose-every``-th training and test frame the pose-error split of
 ``diagnose.diagnose_frames`` (``bin/eval --diagnose``). Writes
 ``benchmarks/results/accuracy/RUN.json`` with the command, commit, CPU and wall times.
+``--kept-points`` / ``--inliers`` measure one part again on a finished run, into its file;
 ``--table`` prints the Markdown rows of every result file instead.
 """
 
@@ -60,7 +61,8 @@ def run(args: argparse.Namespace) -> dict:
     from sgl_jax.cli import train as train_cli
 
     workdir = Path(args.workdir or Path("runs") / "acc" / args.name)
-    if workdir.exists() and not (args.reuse or args.no_train or args.resume or args.kept_points):
+    again = args.kept_points or args.inliers
+    if workdir.exists() and not (args.reuse or args.no_train or args.resume or again):
         raise SystemExit(f"{workdir} exists; pick another --name or pass --reuse")
     overrides = list(args.overrides)
     if args.eval_every:
@@ -68,7 +70,7 @@ def run(args: argparse.Namespace) -> dict:
             f"train.eval_every={args.eval_every}",
             f"train.eval_frames={args.eval_frames}",
         ]
-    if args.kept_points or args.no_train:  # the finished run's config, and its scene with it
+    if again or args.no_train:  # the finished run's config, and its scene with it
         params, config = evaluate.load_run(workdir, overrides)
         scene = train_cli.prepare_scene(args.scene, args.data_root, False, config.data)
     else:
@@ -83,8 +85,8 @@ def run(args: argparse.Namespace) -> dict:
             progress=False,
         )
     train_cli.check_bad_frames(scene, config)
-    if args.kept_points:
-        return _kept_points_again(args, scene, params, config)
+    if again:
+        return _measure_again(args, scene, params, config)
     if args.no_train:  # measure a finished run again (e.g. with other test-time settings)
         train_s, rates = None, {}
     else:
@@ -216,25 +218,31 @@ def table() -> str:
     return "\n".join(lines)
 
 
-def _kept_points_again(args, scene, params, config) -> dict:
-    """The result file of ``--name`` with its ``kept_points`` measured again on the finished
-    run (e.g. to add the change intervals to a result that predates them)."""
+def _measure_again(args, scene, params, config) -> dict:
+    """The result file of ``--name`` with one measurement taken again on the finished run:
+    ``--kept-points`` its ``kept_points`` (e.g. to add the change intervals to a result that
+    predates them), ``--inliers`` the test diagnosis on every frame, per frame (``inliers``:
+    the share of kept patches within the inlier threshold, RANSAC's inliers, the pose)."""
     from sgl_jax import diagnose
 
     path = RESULTS / f"{args.name}.json"
     if not path.exists():
-        raise SystemExit(f"--kept-points updates {path}, which does not exist")
+        raise SystemExit(f"{path} does not exist: measuring again needs the run's result")
     record = json.loads(path.read_text())
     test = scene.split("test")
-    record["kept_points"] = diagnose.kept_point_curve(
-        params, test, config, list(SWEEP), progress=False
-    )
-    record["kept_points_measured"] = {
+    if args.kept_points:
+        key = "kept_points"
+        record[key] = diagnose.kept_point_curve(params, test, config, list(SWEEP), progress=False)
+        print(diagnose.format_kept_points(args.name, record[key]), end="")
+    else:
+        key = "inliers"
+        record[key] = diagnose.diagnose_frames(params, test, config, progress=False)
+        print(diagnose.format_diagnosis(args.name, "test", record[key]), end="")
+    record[f"{key}_measured"] = {
         "command": "python -m benchmarks.accuracy " + shlex.join(sys.argv[1:]),
         "commit": _commit(),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
     }
-    print(diagnose.format_kept_points(args.name, record["kept_points"]), end="")
     return record
 
 
@@ -260,6 +268,11 @@ def main(argv: list[str] | None = None) -> int:
         "--kept-points",
         action="store_true",
         help="with --workdir: measure only the kept points' curve again, into NAME.json",
+    )
+    parser.add_argument(
+        "--inliers",
+        action="store_true",
+        help="with --workdir: measure the test diagnosis per frame (inlier shares) into NAME.json",
     )
     parser.add_argument("--eval-every", type=int, default=0)
     parser.add_argument("--eval-frames", type=int, default=20)

@@ -13,7 +13,11 @@ separate:
 
 Per frame it also reports the median reprojection error (px, ground-truth pose) of y to the
 chosen pixel (``keypoint_px``), to its nearest pixel (``nearest_px``) and, with depth, the
-median distance of y to the nearest ground-truth point of its patch (``coord_error_cm``).
+median distance of y to the nearest ground-truth point of its patch (``coord_error_cm``); the
+share of kept patches whose y lands within ``pnp.inlier_threshold_px`` of the chosen pixel
+(``inlier_frac``: the true inliers, what RANSAC has to find) and the number of inliers of the
+``sgl`` pose (``ransac_inliers``). Pose accuracy rests on the inliers, not on the median point:
+a net can lower its pose error with an unchanged median point by having fewer gross outliers.
 :func:`pixel_choice` measures where the chosen pixel lies against the point's projection, next
 to the centre pixel, a soft-argmax and the nearest pixel; :func:`kept_point_curve` how good the
 points are that each alpha keeps. Every frame is first brought to the training size
@@ -50,11 +54,13 @@ def _predict(params: SGLParams, image: jax.Array, K: jax.Array, cam_to_world: ja
     return coords, jnp.argmax(conf, axis=-1), jnp.argmin(errors, axis=-1), errors, kp
 
 
-def _pose_errors(points3d, points2d, mask, frame, config: Config) -> tuple[float, float]:
+def _localize(points3d, points2d, mask, frame, config: Config) -> tuple[tuple[float, float], int]:
+    """(translation cm, rotation deg) of the PnP+RANSAC pose and its number of inliers."""
     result = pnp.solve_pnp_ransac_host(points3d, points2d, mask, frame.K, config.pnp)
     if not result.success:
-        return float("inf"), float("inf")
-    return metrics.pose_errors(frame.cam_to_world, np.asarray(result.cam_to_world))
+        return (float("inf"), float("inf")), 0
+    errors = metrics.pose_errors(frame.cam_to_world, np.asarray(result.cam_to_world))
+    return errors, int(result.num_inliers)
 
 
 def diagnose_frame(params: SGLParams, frame: Any, config: Config, alpha: float) -> dict:
@@ -89,13 +95,17 @@ def diagnose_frame(params: SGLParams, frame: Any, config: Config, alpha: float) 
     points = coords.reshape(n, 3)
     errors = errors.reshape(n, -1)
     mask = np.asarray(kp.mask)
+    keypoint_px = errors[rows, chosen][mask]
+    sgl_pose, ransac_inliers = _localize(points, centres[rows, chosen], mask, frame, config)
     record = {
         "name": frame.name,
         "kept": int(mask.sum()),
-        "keypoint_px": float(np.median(errors[rows, chosen][mask])),
+        "keypoint_px": float(np.median(keypoint_px)),
         "nearest_px": float(np.median(errors[rows, nearest][mask])),
-        "sgl": _pose_errors(points, centres[rows, chosen], mask, frame, config),
-        "nearest_pixel": _pose_errors(points, centres[rows, nearest], mask, frame, config),
+        "inlier_frac": float(np.mean(keypoint_px < config.pnp.inlier_threshold_px)),
+        "ransac_inliers": ransac_inliers,
+        "sgl": sgl_pose,
+        "nearest_pixel": _localize(points, centres[rows, nearest], mask, frame, config)[0],
         "true_points": None,
         "coord_error_cm": None,
     }
@@ -107,9 +117,9 @@ def diagnose_frame(params: SGLParams, frame: Any, config: Config, alpha: float) 
         closest = np.where(valid, distance, np.inf).min(axis=1)
         record["coord_error_cm"] = float(100 * np.median(closest[has_target]))
         truth_ok = mask & valid[rows, chosen]
-        record["true_points"] = _pose_errors(
+        record["true_points"] = _localize(
             targets[rows, chosen], centres[rows, chosen], truth_ok, frame, config
-        )
+        )[0]
     return record
 
 
@@ -124,7 +134,9 @@ def diagnose_frames(
 ) -> dict:
     """:func:`diagnose_frame` on every ``every``-th frame; returns ``{"alpha", "frames":
     [records], "summary": {way: {"median_translation_cm", "median_rotation_deg"} for each way
-    measured, "keypoint_px", "nearest_px", "coord_error_cm": medians over frames}}``."""
+    measured, "keypoint_px", "nearest_px", "coord_error_cm", "inlier_frac", "ransac_inliers":
+    medians over frames, "inlier_frac_spearman": the rank correlation over frames of
+    ``inlier_frac`` and the ``sgl`` translation error (None for one frame)}}``."""
     if every < 1:
         raise ValueError(f"every must be >= 1, got {every}")
     alpha = config.selection.alpha if alpha is None else float(alpha)
@@ -143,9 +155,16 @@ def diagnose_frames(
                 "median_translation_cm": float(np.median(t_cm)),
                 "median_rotation_deg": float(np.median(r_deg)),
             }
-    for key in ("keypoint_px", "nearest_px", "coord_error_cm"):
+    for key in ("keypoint_px", "nearest_px", "coord_error_cm", "inlier_frac", "ransac_inliers"):
         values = [r[key] for r in records if r[key] is not None]
         summary[key] = float(np.median(values)) if values else None
+    summary["inlier_frac_spearman"] = (
+        metrics.rank_correlation(
+            [r["inlier_frac"] for r in records], [r["sgl"][0] for r in records]
+        )
+        if len(records) > 1
+        else None
+    )
     return {"alpha": alpha, "frames": records, "summary": summary}
 
 
@@ -425,6 +444,16 @@ def format_diagnosis(name: str, split: str, diagnosis: dict) -> str:
     lines.append(
         f"reprojection of the points (px, median): {summary['keypoint_px']:.2f} at the "
         f"confidence's pixel, {summary['nearest_px']:.2f} at the nearest pixel"
+    )
+    lines.append(
+        f"kept patches within the inlier threshold (true inliers, median): "
+        f"{100 * summary['inlier_frac']:.1f} %; RANSAC inliers (median): "
+        f"{summary['ransac_inliers']:.0f}"
+        + (
+            f"; Spearman of the share and the SGL cm: {summary['inlier_frac_spearman']:.2f}"
+            if summary["inlier_frac_spearman"] is not None
+            else ""
+        )
     )
     if summary["coord_error_cm"] is not None:
         lines.append(

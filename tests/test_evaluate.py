@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import sgl_jax
-from sgl_jax import checkpoint, diagnose, evaluate, model
+from sgl_jax import checkpoint, diagnose, evaluate, metrics, model
 from sgl_jax.config import Config, DataConfig, LossConfig, ModelConfig, PnPConfig, save_json
 from sgl_jax.data import open_scene, pipeline, synthetic
 
@@ -274,7 +274,8 @@ def test_median_change_interval_is_a_paired_frame_bootstrap():
 
 
 def test_diagnosis_matches_numpy_and_true_points_give_the_true_pose(params, frames):
-    config = _config()
+    # A threshold that splits the random net's patches, so the inlier share is a real count.
+    config = _config(inlier_threshold_px=100.0)
     result = diagnose.diagnose_frames(params, frames, config, alpha=0.0, progress=False)
     assert len(result["frames"]) == len(frames)
     frame, record = frames[0], result["frames"][0]
@@ -299,8 +300,12 @@ def test_diagnosis_matches_numpy_and_true_points_give_the_true_pose(params, fram
     assert record["kept"] == len(uv)  # alpha 0 keeps every patch
     np.testing.assert_allclose(record["nearest_px"], np.median(errors.min(-1)), rtol=1e-3)
     np.testing.assert_allclose(record["keypoint_px"], np.median(chosen), rtol=1e-3)
+    threshold = config.pnp.inlier_threshold_px
+    assert 0 < np.mean(chosen < threshold) < 1  # a share that a wrong count would miss
+    assert record["inlier_frac"] == pytest.approx(np.mean(chosen < threshold), abs=1e-9)
     for record in result["frames"]:
         assert record["keypoint_px"] >= record["nearest_px"]
+        assert 0 <= record["ransac_inliers"] <= record["kept"]
         # The true points (rendered depth, 1 mm noise) at any pixels give the true pose.
         t_cm, r_deg = record["true_points"]
         assert t_cm < 1.0 and r_deg < 0.5
@@ -309,6 +314,12 @@ def test_diagnosis_matches_numpy_and_true_points_give_the_true_pose(params, fram
     for way in diagnose.WAYS:
         t_cm = [r[way][0] for r in result["frames"]]
         assert summary[way]["median_translation_cm"] == pytest.approx(np.median(t_cm))
+    shares = [r["inlier_frac"] for r in result["frames"]]
+    assert summary["inlier_frac"] == pytest.approx(np.median(shares))
+    sgl_cm = [r["sgl"][0] for r in result["frames"]]
+    assert summary["inlier_frac_spearman"] == pytest.approx(
+        metrics.rank_correlation(shares, sgl_cm)
+    )
     with pytest.raises(ValueError, match="every"):
         diagnose.diagnose_frames(params, frames, config, every=0)
 
