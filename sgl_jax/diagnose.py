@@ -15,9 +15,11 @@ Per frame it also reports the median reprojection error (px, ground-truth pose) 
 chosen pixel (``keypoint_px``), to its nearest pixel (``nearest_px``) and, with depth, the
 median distance of y to the nearest ground-truth point of its patch (``coord_error_cm``); the
 share of kept patches whose y lands within ``pnp.inlier_threshold_px`` of the chosen pixel
-(``inlier_frac``: the true inliers, what RANSAC has to find) and the number of inliers of the
-``sgl`` pose (``ransac_inliers``). Pose accuracy rests on the inliers, not on the median point:
-a net can lower its pose error with an unchanged median point by having fewer gross outliers.
+(``inlier_frac``: the true inliers, what RANSAC has to find), the number of inliers of the
+``sgl`` pose (``ransac_inliers``) and how alike neighbouring inliers' residuals are
+(:func:`neighbour_residual_correlation`): PnP averages independent point errors away but not
+errors that whole regions share, so two nets with the same median point and inlier share can
+localize differently (docs/ACCURACY.md, session 25).
 :func:`pixel_choice` measures where the chosen pixel lies against the point's projection, next
 to the centre pixel, a soft-argmax and the nearest pixel; :func:`kept_point_curve` how good the
 points are that each alpha keeps. Every frame is first brought to the training size
@@ -43,6 +45,8 @@ from sgl_jax.model import SGLParams
 from sgl_jax.progress import progress_bar
 
 WAYS = ("sgl", "nearest_pixel", "true_points")
+# Per-frame figures that :func:`diagnose_frames` ranks against the frame's SGL pose error.
+_PER_FRAME_CAUSES = ("inlier_frac", "ransac_inliers", "residual_neighbour_corr")
 
 
 @jax.jit
@@ -50,8 +54,38 @@ def _predict(params: SGLParams, image: jax.Array, K: jax.Array, cam_to_world: ja
     coords, conf = model.apply(params, image[None])
     coords, conf = coords[0], conf[0]
     kp = keypoints.select_keypoints(conf, alpha)
-    errors, _ = losses.patch_reprojection_errors(coords, K, cam_to_world)
-    return coords, jnp.argmax(conf, axis=-1), jnp.argmin(errors, axis=-1), errors, kp
+    errors, points_cam = losses.patch_reprojection_errors(coords, K, cam_to_world)
+    projected = geometry.project(K, points_cam)
+    return coords, jnp.argmax(conf, axis=-1), jnp.argmin(errors, axis=-1), errors, projected, kp
+
+
+def neighbour_residual_correlation(residuals: np.ndarray, inliers: np.ndarray) -> float:
+    """How alike the reprojection residuals of neighbouring patches are.
+
+    ``residuals`` [h, w, 2] (px): each patch's projected point minus its chosen pixel under
+    the ground-truth pose; ``inliers`` [h, w] bool: the patches to count. The inliers' mean
+    residual (a shift of the whole image, which the pose absorbs) is taken out first; then,
+    over every pair of 4-neighbour patches that are both inliers, ``sum(r_a . r_b) /
+    sqrt(sum |r_a|^2 sum |r_b|^2)``: 0 for independent errors, 1 where neighbours err alike.
+    PnP's least squares averages independent errors away but not correlated ones, so at one
+    inlier count a higher correlation means a worse pose. NaN without a neighbouring pair.
+    """
+    residuals = np.asarray(residuals, np.float64)
+    inliers = np.asarray(inliers, bool)
+    if not inliers.any():
+        return float("nan")
+    centred = residuals - residuals[inliers].mean(axis=0)
+    dot = first = second = 0.0
+    for a, b, both in (
+        (centred[:, :-1], centred[:, 1:], inliers[:, :-1] & inliers[:, 1:]),
+        (centred[:-1], centred[1:], inliers[:-1] & inliers[1:]),
+    ):
+        dot += float(np.sum(a[both] * b[both]))
+        first += float(np.sum(a[both] ** 2))
+        second += float(np.sum(b[both] ** 2))
+    if first == 0.0 or second == 0.0:
+        return float("nan")
+    return dot / np.sqrt(first * second)
 
 
 def _localize(points3d, points2d, mask, frame, config: Config) -> tuple[tuple[float, float], int]:
@@ -78,7 +112,7 @@ def diagnose_frame(params: SGLParams, frame: Any, config: Config, alpha: float) 
         image=frame.image[:height, :width],
         depth=None if frame.depth is None else frame.depth[:height, :width],
     )
-    coords, chosen, nearest, errors, kp = jax.device_get(
+    coords, chosen, nearest, errors, projected, kp = jax.device_get(
         _predict(
             params,
             jnp.asarray(frame.image),
@@ -96,14 +130,19 @@ def diagnose_frame(params: SGLParams, frame: Any, config: Config, alpha: float) 
     errors = errors.reshape(n, -1)
     mask = np.asarray(kp.mask)
     keypoint_px = errors[rows, chosen][mask]
+    inliers = mask & (errors[rows, chosen] < config.pnp.inlier_threshold_px)
+    residuals = projected.reshape(n, 2) - centres[rows, chosen]
     sgl_pose, ransac_inliers = _localize(points, centres[rows, chosen], mask, frame, config)
     record = {
         "name": frame.name,
         "kept": int(mask.sum()),
         "keypoint_px": float(np.median(keypoint_px)),
         "nearest_px": float(np.median(errors[rows, nearest][mask])),
-        "inlier_frac": float(np.mean(keypoint_px < config.pnp.inlier_threshold_px)),
+        "inlier_frac": float(inliers.sum() / max(mask.sum(), 1)),
         "ransac_inliers": ransac_inliers,
+        "residual_neighbour_corr": neighbour_residual_correlation(
+            residuals.reshape(grid_h, grid_w, 2), inliers.reshape(grid_h, grid_w)
+        ),
         "sgl": sgl_pose,
         "nearest_pixel": _localize(points, centres[rows, nearest], mask, frame, config)[0],
         "true_points": None,
@@ -134,9 +173,10 @@ def diagnose_frames(
 ) -> dict:
     """:func:`diagnose_frame` on every ``every``-th frame; returns ``{"alpha", "frames":
     [records], "summary": {way: {"median_translation_cm", "median_rotation_deg"} for each way
-    measured, "keypoint_px", "nearest_px", "coord_error_cm", "inlier_frac", "ransac_inliers":
-    medians over frames, "inlier_frac_spearman": the rank correlation over frames of
-    ``inlier_frac`` and the ``sgl`` translation error (None for one frame)}}``."""
+    measured, "keypoint_px", "nearest_px", "coord_error_cm", "inlier_frac", "ransac_inliers",
+    "residual_neighbour_corr": medians over frames (the finite ones), and for the last three
+    "<key>_spearman": their rank correlation over frames with the ``sgl`` translation error
+    (None for one frame or where a frame's figure is NaN)}}``."""
     if every < 1:
         raise ValueError(f"every must be >= 1, got {every}")
     alpha = config.selection.alpha if alpha is None else float(alpha)
@@ -155,16 +195,14 @@ def diagnose_frames(
                 "median_translation_cm": float(np.median(t_cm)),
                 "median_rotation_deg": float(np.median(r_deg)),
             }
-    for key in ("keypoint_px", "nearest_px", "coord_error_cm", "inlier_frac", "ransac_inliers"):
-        values = [r[key] for r in records if r[key] is not None]
+    for key in ("keypoint_px", "nearest_px", "coord_error_cm", *_PER_FRAME_CAUSES):
+        values = [r[key] for r in records if r[key] is not None and np.isfinite(r[key])]
         summary[key] = float(np.median(values)) if values else None
-    summary["inlier_frac_spearman"] = (
-        metrics.rank_correlation(
-            [r["inlier_frac"] for r in records], [r["sgl"][0] for r in records]
-        )
-        if len(records) > 1
-        else None
-    )
+    sgl_cm = [r["sgl"][0] for r in records]
+    for key in _PER_FRAME_CAUSES:  # which of them goes with the frame's pose error
+        values = [r[key] for r in records]
+        usable = len(records) > 1 and bool(np.all(np.isfinite(values)))
+        summary[f"{key}_spearman"] = metrics.rank_correlation(values, sgl_cm) if usable else None
     return {"alpha": alpha, "frames": records, "summary": summary}
 
 
@@ -445,16 +483,16 @@ def format_diagnosis(name: str, split: str, diagnosis: dict) -> str:
         f"reprojection of the points (px, median): {summary['keypoint_px']:.2f} at the "
         f"confidence's pixel, {summary['nearest_px']:.2f} at the nearest pixel"
     )
-    lines.append(
-        f"kept patches within the inlier threshold (true inliers, median): "
-        f"{100 * summary['inlier_frac']:.1f} %; RANSAC inliers (median): "
-        f"{summary['ransac_inliers']:.0f}"
-        + (
-            f"; Spearman of the share and the SGL cm: {summary['inlier_frac_spearman']:.2f}"
-            if summary["inlier_frac_spearman"] is not None
-            else ""
-        )
-    )
+    causes = {
+        "inlier_frac": ("kept patches within the inlier threshold (true inliers)", 100.0, "%"),
+        "ransac_inliers": ("inliers of the SGL pose", 1.0, ""),
+        "residual_neighbour_corr": ("neighbouring inliers' residual correlation", 1.0, ""),
+    }
+    lines += ["", "| per frame | median | Spearman with SGL cm |", "|---|---:|---:|"]
+    for key, (label, scale, unit) in causes.items():
+        median, rank = summary[key], summary[f"{key}_spearman"]
+        median = "-" if median is None else f"{scale * median:.3g}{unit}"
+        lines.append(f"| {label} | {median} | {'-' if rank is None else f'{rank:.2f}'} |")
     if summary["coord_error_cm"] is not None:
         lines.append(
             f"distance to the nearest true point of the patch: {summary['coord_error_cm']:.2f} cm"

@@ -320,8 +320,35 @@ def test_diagnosis_matches_numpy_and_true_points_give_the_true_pose(params, fram
     assert summary["inlier_frac_spearman"] == pytest.approx(
         metrics.rank_correlation(shares, sgl_cm)
     )
+    assert "residual correlation" in diagnose.format_diagnosis("tiny", "test", result)
     with pytest.raises(ValueError, match="every"):
         diagnose.diagnose_frames(params, frames, config, every=0)
+
+
+def test_neighbour_residual_correlation_against_a_direct_sum():
+    rng = np.random.default_rng(0)
+    residuals = rng.normal(size=(12, 15, 2))
+    inliers = rng.random((12, 15)) < 0.7
+    correlation = diagnose.neighbour_residual_correlation
+    # Independent computation: each right and lower neighbour pair, one at a time.
+    mean = residuals[inliers].mean(axis=0)
+    dot = first = second = 0.0
+    for i, j in np.ndindex(12, 15):
+        for k, m in ((i, j + 1), (i + 1, j)):
+            if k < 12 and m < 15 and inliers[i, j] and inliers[k, m]:
+                a, b = residuals[i, j] - mean, residuals[k, m] - mean
+                dot, first, second = dot + a @ b, first + a @ a, second + b @ b
+    independent = correlation(residuals, inliers)
+    assert independent == pytest.approx(dot / math.sqrt(first * second))
+    assert abs(independent) < 0.15  # independent errors hardly correlate
+    # Errors that regions share correlate; a shift of the whole image is taken out.
+    rows, cols = np.mgrid[0:12, 0:15]
+    smooth = np.stack([np.sin(cols / 4.0), np.cos(rows / 4.0)], axis=-1)
+    assert correlation(smooth, inliers) > 0.8
+    assert correlation(smooth + [3.0, -2.0], inliers) == pytest.approx(correlation(smooth, inliers))
+    checkerboard = np.where(((rows + cols) % 2 == 0)[..., None], 1.0, -1.0) * [1.0, 0.0]
+    assert correlation(checkerboard, np.ones((12, 15), bool)) == pytest.approx(-1.0)
+    assert math.isnan(correlation(residuals, np.zeros((12, 15), bool)))
 
 
 def test_pixel_choice_matches_numpy(params, frames):
