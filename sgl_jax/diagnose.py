@@ -237,7 +237,9 @@ def kept_point_curve(
     returns one row per alpha: ``alpha``, ``kept_frac``, ``median_px``, ``median_cm``
     (None without depth) and ``change_px_interval`` / ``change_cm_interval``, the 90 %
     frame-bootstrap interval of the change of the median from the first alpha's
-    (:func:`median_change_interval`). With depth also ``median_depth_m``, the kept true
+    (:func:`median_change_interval`), and ``step_change_cm_interval``, that of the change from
+    the alpha before (None in the first row and without depth). With depth also
+    ``median_depth_m``, the kept true
     points' median depth in the camera, and ``median_cm_per_m`` (with its
     ``change_cm_per_m_interval``), the 3D error over that depth: a pixel of error costs
     more centimetres the farther its point, so a confidence that rates the image-plane error
@@ -293,6 +295,12 @@ def kept_point_curve(
     change_cm = median_change_interval(pooled_cm) if pooled_cm[0] else no_depth
     change_cm_per_m = median_change_interval(pooled_cm_per_m) if pooled_cm[0] else no_depth
     change_px = median_change_interval(pooled_px)
+    # Each alpha against the one before it: where the curve wiggles, whether the frames
+    # resolve a rise ("falls, or at least does not rise") or only noise.
+    step_cm = [None] + [
+        median_change_interval(pooled_cm[a - 1 : a + 1])[1] if pooled_cm[0] else None
+        for a in range(1, len(alphas))
+    ]
     rows = []
     for a, alpha in enumerate(alphas):
         rows.append(
@@ -305,6 +313,7 @@ def kept_point_curve(
                 "median_cm_per_m": _finite_median(pooled_cm_per_m[a]),
                 "change_px_interval": change_px[a],
                 "change_cm_interval": change_cm[a],
+                "step_change_cm_interval": step_cm[a],
                 "change_cm_per_m_interval": change_cm_per_m[a],
             }
         )
@@ -441,9 +450,9 @@ def format_kept_points(name: str, rows: Sequence[dict]) -> str:
     lines = [
         f"{name}: the kept patches' points at the confidence's pixel, against the truth "
         f"(change from alpha {rows[0]['alpha']:g}: 90 % frame-bootstrap interval)",
-        "| alpha | kept % | median px | change px | median cm | change cm | depth m | cm per m "
-        "| change cm per m |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| alpha | kept % | median px | change px | median cm | change cm | from the alpha "
+        "before, cm | depth m | cm per m | change cm per m |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
 
     def value(row: dict, key: str) -> str:
@@ -453,7 +462,8 @@ def format_kept_points(name: str, rows: Sequence[dict]) -> str:
         lines.append(
             f"| {row['alpha']:g} | {100.0 * row['kept_frac']:.1f} | {row['median_px']:.2f} | "
             f"{change(row['change_px_interval'])} | {value(row, 'median_cm')} | "
-            f"{change(row['change_cm_interval'])} | {value(row, 'median_depth_m')} | "
+            f"{change(row['change_cm_interval'])} | "
+            f"{change(row.get('step_change_cm_interval'))} | {value(row, 'median_depth_m')} | "
             f"{value(row, 'median_cm_per_m')} | {change(row.get('change_cm_per_m_interval'))} |"
         )
     return "\n".join(lines) + "\n"

@@ -249,6 +249,12 @@ def test_kept_points_depth_split_matches_the_depth_images(params, frames):
     np.testing.assert_allclose(row["median_cm_per_m"], np.median(errors_cm / depths), rtol=1e-4)
     assert row["change_cm_per_m_interval"] == [0.0, 0.0]
     assert "cm per m" in diagnose.format_kept_points("tiny", [row])
+    # With two alphas the change from the alpha before is the change from the first: the same
+    # bootstrap draws give the same interval; the first row has no alpha before it.
+    first, second = diagnose.kept_point_curve(params, frames, config, [0.0, 0.5], progress=False)
+    assert first["step_change_cm_interval"] is None
+    assert second["step_change_cm_interval"] == second["change_cm_interval"]
+    assert second["kept_frac"] < 1.0
 
 
 def test_median_change_interval_is_a_paired_frame_bootstrap():
