@@ -67,8 +67,8 @@ def neighbour_residual_correlation(residuals: np.ndarray, inliers: np.ndarray) -
     residual (a shift of the whole image, which the pose absorbs) is taken out first; then,
     over every pair of 4-neighbour patches that are both inliers, ``sum(r_a . r_b) /
     sqrt(sum |r_a|^2 sum |r_b|^2)``: 0 for independent errors, 1 where neighbours err alike.
-    PnP's least squares averages independent errors away but not correlated ones, so at one
-    inlier count a higher correlation means a worse pose. NaN without a neighbouring pair.
+    PnP's least squares averages independent errors away, not errors that a region shares.
+    NaN without a neighbouring pair.
     """
     residuals = np.asarray(residuals, np.float64)
     inliers = np.asarray(inliers, bool)
