@@ -8,7 +8,8 @@ and the kept points' errors per alpha (``diagnose.kept_point_curve``), the test 
 distance to the nearest training view (``evaluate.error_by_view_distance``), and on every
 ``--diagnose-every``-th training and test frame the pose-error split of
 ``diagnose.diagnose_frames`` (``bin/eval --diagnose``). Writes
-``benchmarks/results/accuracy/RUN.json`` with the command, commit, CPU and wall times.
+``benchmarks/results/accuracy/RUN.json`` with the command, the commit when it started (the code
+it imported), CPU and wall times.
 ``--kept-points`` / ``--inliers`` measure one part again on a finished run, into its file;
 ``--table`` prints the Markdown rows of every result file instead.
 """
@@ -60,6 +61,7 @@ def run(args: argparse.Namespace) -> dict:
     from sgl_jax import train as train_lib
     from sgl_jax.cli import train as train_cli
 
+    commit = _commit()  # the code this run imports, before anything is committed beside it
     workdir = Path(args.workdir or Path("runs") / "acc" / args.name)
     again = args.kept_points or args.inliers
     if workdir.exists() and not (args.reuse or args.no_train or args.resume or again):
@@ -86,7 +88,7 @@ def run(args: argparse.Namespace) -> dict:
         )
     train_cli.check_bad_frames(scene, config)
     if again:
-        return _measure_again(args, scene, params, config)
+        return _measure_again(args, scene, params, config, commit)
     if args.no_train:  # measure a finished run again (e.g. with other test-time settings)
         train_s, rates = None, {}
     else:
@@ -118,7 +120,7 @@ def run(args: argparse.Namespace) -> dict:
     return {
         "name": args.name,
         "command": "python -m benchmarks.accuracy " + shlex.join(sys.argv[1:]),
-        "commit": _commit(),
+        "commit": commit,
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "cpu": {k: v for k, v in timing.cpu_info().items() if k != "flags"},
         "scene": args.scene,
@@ -218,7 +220,7 @@ def table() -> str:
     return "\n".join(lines)
 
 
-def _measure_again(args, scene, params, config) -> dict:
+def _measure_again(args, scene, params, config, commit: str) -> dict:
     """The result file of ``--name`` with one measurement taken again on the finished run:
     ``--kept-points`` its ``kept_points`` (e.g. to add the change intervals to a result that
     predates them), ``--inliers`` the test diagnosis on every frame, per frame (``inliers``:
@@ -240,7 +242,7 @@ def _measure_again(args, scene, params, config) -> dict:
         print(diagnose.format_diagnosis(args.name, "test", record[key]), end="")
     record[f"{key}_measured"] = {
         "command": "python -m benchmarks.accuracy " + shlex.join(sys.argv[1:]),
-        "commit": _commit(),
+        "commit": commit,
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
     }
     return record
