@@ -268,3 +268,34 @@ def test_warp_pixels_follow_a_tilted_warp():
     moved = augment.warp_pixels(pixels, K, pose, warp.K, warp.cam_to_world)
     expected = cv2.perspectiveTransform(pixels[None], warp.homography)[0]
     np.testing.assert_allclose(moved, expected, atol=1e-3)
+
+
+def test_a_crop_that_misses_the_frame_is_an_empty_example():
+    """A crop drawn near a corner of the scaled frame and rolled about the frame's centre can
+    land wholly outside it (80x64 crops of 640x480 frames, DSAC*'s scale and roll): it comes
+    back as zero pixels and no valid depth, with the drawn camera, instead of an OpenCV error."""
+    config = DataConfig(image_width=640, image_height=480, crop_width=80, crop_height=64)
+    K = geometry.intrinsics(525.0, 525.0, 320.0, 240.0)
+    rng = np.random.default_rng(0)
+    image = rng.integers(1, 256, (480, 640, 3), dtype=np.uint8)
+    depth = np.full((480, 640), 2.0, np.float32)
+
+    def misses(seed):
+        warp = sample_warp(
+            np.random.default_rng(seed), K, np.eye(4), (640, 480), (80, 64), config, (640, 480)
+        )
+        x0, y0, x1, y1 = augment.source_window(warp, (640, 480))
+        return x1 <= x0 or y1 <= y0
+
+    seed = next(s for s in range(2000) if misses(s))
+    out_image, out_depth, out_K, out_pose = augment_frame(
+        image, depth, K, np.eye(4), (640, 480), config, np.random.default_rng(seed)
+    )
+    assert out_image.shape == (64, 80, 3) and out_image.dtype == np.uint8
+    assert out_depth.shape == (64, 80) and out_depth.dtype == np.float32
+    assert not out_image.any() and not out_depth.any()
+    warp = sample_warp(
+        np.random.default_rng(seed), K, np.eye(4), (640, 480), (80, 64), config, (640, 480)
+    )
+    np.testing.assert_allclose(out_K, warp.K)
+    np.testing.assert_allclose(out_pose, warp.cam_to_world)

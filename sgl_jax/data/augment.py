@@ -285,6 +285,13 @@ def augment_frame(
     # Only the source window the output reads is jittered, blurred and warped (a training
     # crop reads a fraction of its frame); the result equals the whole frame's.
     x0, y0, x1, y1 = source_window(warp, in_size)
+    if x1 <= x0 or y1 <= y0:
+        # A crop drawn near a corner of the scaled frame and rolled about the frame's centre
+        # can miss the frame altogether (0.2 % of 80x64 crops of 640x480 frames with
+        # DSAC*'s scale and roll): it is an all-invalid example (no depth, zero pixels).
+        width, height = warp.size
+        empty = np.zeros((height, width, 3), np.uint8), np.zeros((height, width), np.float32)
+        return *empty, warp.K, warp.cam_to_world
     window = dataclasses.replace(warp, homography=warp.homography @ _translation(x0, y0))
     source = image[y0:y1, x0:x1]
     if rng is not None:
