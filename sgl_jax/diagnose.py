@@ -129,8 +129,9 @@ def diagnose_frame(params: SGLParams, frame: Any, config: Config, alpha: float) 
     points = coords.reshape(n, 3)
     errors = errors.reshape(n, -1)
     mask = np.asarray(kp.mask)
-    keypoint_px = errors[rows, chosen][mask]
-    inliers = mask & (errors[rows, chosen] < config.pnp.inlier_threshold_px)
+    chosen_px = errors[rows, chosen]
+    keypoint_px = chosen_px[mask]
+    inliers = mask & (chosen_px < config.pnp.inlier_threshold_px)
     residuals = projected.reshape(n, 2) - centres[rows, chosen]
     sgl_pose, ransac_inliers = _localize(points, centres[rows, chosen], mask, frame, config)
     record = {
