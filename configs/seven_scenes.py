@@ -43,7 +43,8 @@ def get_config(preset: str = "paper") -> Config:
         return dataclasses.replace(
             config,
             # A 65-px receptive field (context_3x3=3), 27 % of the 240-px frame: on redkitchen-dev
-            # 5.13 / 4.7 cm against 5.60 / 5.4 cm at the paper's 113 px (seeds 0 / 1, ACCURACY.md).
+            # 5.13 / 4.72 / 5.30 cm (seeds 0 / 1 / 2) against 5.60 / 5.41 cm at the paper's 113 px
+            # (seeds 0 / 1); 49 px was a wash over two seeds (ACCURACY.md, sessions 24-25).
             model=ModelConfig(width=0.25, spatial_layers=4, context_3x3=3),
             selection=SelectionConfig(alpha=0.2),
             # The synthetic preset's reprojection term (0.03 per px at the centre pixel): on

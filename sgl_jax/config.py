@@ -171,6 +171,13 @@ class DataConfig:
     aug_brightness: float = 0.1
     aug_contrast: float = 0.1
     aug_saturation: float = 0.1
+    # Cutout (not in the paper; augment.cutout): the probability that an augmented training
+    # example gets one rectangle, each side a uniform fraction in aug_cutout_size of the
+    # example's, filled with its mean colour and with no depth there (on frames with depth, no
+    # coordinate target), so that a patch learns its point from the part of its context it
+    # still sees (a new viewpoint hides and reveals parts of it).
+    aug_cutout: float = 0.0
+    aug_cutout_size: tuple = (0.25, 0.5)
     # Training crops (ACE's many-views-per-step diversity): > 0 makes each augmented training
     # example a random crop of this size (px, whole patches) of the frame as scaled to
     # image_width x image_height, so that batch_size counts crops; 0 trains on whole frames.
@@ -206,6 +213,12 @@ class DataConfig:
             )
         if not 0.0 < self.novel_view_share < 1.0:
             raise ValueError(f"novel_view_share must be in (0, 1), got {self.novel_view_share}")
+        low, high = self.aug_cutout_size
+        if not 0.0 <= self.aug_cutout <= 1.0 or not 0.0 < low <= high <= 1.0:
+            raise ValueError(
+                "aug_cutout must be in [0, 1] and aug_cutout_size (low, high) with "
+                f"0 < low <= high <= 1, got {self.aug_cutout} and {self.aug_cutout_size}"
+            )
 
 
 @dataclasses.dataclass(frozen=True)

@@ -10,6 +10,7 @@ from sgl_jax.config import DataConfig
 from sgl_jax.data import (
     BatchIterator,
     DataError,
+    augment,
     batch_indices,
     drop_bad_frames,
     make_batch,
@@ -260,3 +261,68 @@ def test_bad_crop_sizes_are_refused(frames, crop):
 def test_negative_crop_sizes_are_refused_at_once():
     with pytest.raises(ValueError, match="crop"):
         dataclasses.replace(CONFIG, crop_width=-8, crop_height=8)
+
+
+def _erased_box(changed):
+    """(y0, y1, x0, x1) of the mask's bounding box, asserting the mask fills it."""
+    ys, xs = np.nonzero(changed)
+    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+    assert changed[y0:y1, x0:x1].all() and changed.sum() == (y1 - y0) * (x1 - x0)
+    return y0, y1, x0, x1
+
+
+def test_cutout_is_the_same_example_with_one_mean_coloured_box_without_depth(frames):
+    """The cutout's draws come after every other draw, so the example is the cutout-free one
+    (same seed) except for one box of the image's mean colour whose depth is 0."""
+    config = dataclasses.replace(CONFIG, aug_cutout_size=(0.25, 0.5))
+    erased = 0
+    for step in range(6):
+        plain = make_batch(frames, config, batch_size=3, seed=0, step=step)
+        cut = make_batch(
+            frames, dataclasses.replace(config, aug_cutout=1.0), batch_size=3, seed=0, step=step
+        )
+        for key in ("K", "cam_to_world", "index", "has_depth"):
+            np.testing.assert_array_equal(plain[key], cut[key])
+        for slot in range(3):
+            image, depth = plain["image"][slot], plain["depth"][slot]
+            changed = np.any(image != cut["image"][slot], axis=-1) | (depth != cut["depth"][slot])
+            if not changed.any():  # the box's colour and depth happened to equal what was there
+                continue
+            erased += 1
+            y0, y1, x0, x1 = _erased_box(changed)
+            box = np.zeros(depth.shape, bool)
+            box[y0:y1, x0:x1] = True
+            mean = np.round(image.reshape(-1, 3).astype(np.float64).mean(axis=0))
+            # the box's pixels are all the mean colour (the box may extend past `changed`
+            # only where a pixel already had that colour and no depth)
+            assert np.all(cut["image"][slot][changed] == mean)
+            assert np.all(cut["depth"][slot][changed] == 0.0)
+            np.testing.assert_array_equal(cut["image"][slot][~box], image[~box])
+            assert 0.25 * 24 - 1 <= y1 - y0 <= 0.5 * 24 + 1
+            assert 0.25 * 32 - 1 <= x1 - x0 <= 0.5 * 32 + 1
+    assert erased >= 12
+
+
+def test_cutout_probability_and_off_draws_nothing():
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 256, (24, 32, 3), dtype=np.uint8)
+    depth = rng.uniform(1.0, 2.0, (24, 32)).astype(np.float32)
+    off = DataConfig()
+    draw = np.random.default_rng(5)
+    out = augment.cutout(image, depth, draw, off)
+    assert out[0] is image and out[1] is depth
+    assert draw.uniform() == np.random.default_rng(5).uniform()  # nothing was drawn
+    half = DataConfig(aug_cutout=0.5)
+    hits = [
+        bool(np.any(augment.cutout(image, depth, np.random.default_rng(s), half)[1] == 0))
+        for s in range(400)
+    ]
+    assert 0.42 < np.mean(hits) < 0.58
+
+
+@pytest.mark.parametrize(
+    "fields", [{"aug_cutout": 1.5}, {"aug_cutout": -0.1}, {"aug_cutout_size": (0.5, 0.25)}]
+)
+def test_bad_cutout_settings_are_refused(fields):
+    with pytest.raises(ValueError, match="aug_cutout"):
+        DataConfig(**fields)

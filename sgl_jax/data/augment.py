@@ -263,6 +263,26 @@ def jitter_colors(
     return cv2.transform(image, matrix)
 
 
+def cutout(
+    image: np.ndarray, depth: np.ndarray, rng: np.random.Generator, config: DataConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """(image [H, W, 3] uint8, depth [H, W] float32) with, at probability ``config.aug_cutout``,
+    one rectangle (sides uniform fractions in ``config.aug_cutout_size`` of the image's, at a
+    uniform position inside it) filled with the image's mean colour and its depth set to 0
+    (invalid). Draws nothing from ``rng`` when ``aug_cutout`` is 0."""
+    if config.aug_cutout <= 0.0 or rng.uniform() >= config.aug_cutout:
+        return image, depth
+    height, width = depth.shape
+    low, high = config.aug_cutout_size
+    w = max(1, round(width * rng.uniform(low, high)))
+    h = max(1, round(height * rng.uniform(low, high)))
+    x0, y0 = rng.integers(0, width - w + 1), rng.integers(0, height - h + 1)
+    image, depth = image.copy(), depth.copy()
+    image[y0 : y0 + h, x0 : x0 + w] = np.round(image.reshape(-1, 3).mean(axis=0)).astype(np.uint8)
+    depth[y0 : y0 + h, x0 : x0 + w] = 0.0
+    return image, depth
+
+
 def augment_frame(
     image: np.ndarray,
     depth: np.ndarray,

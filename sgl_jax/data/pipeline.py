@@ -30,7 +30,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from sgl_jax.config import DataConfig
-from sgl_jax.data.augment import augment_frame, output_size, warp_pixels
+from sgl_jax.data.augment import augment_frame, cutout, output_size, warp_pixels
 from sgl_jax.data.records import LOG, DataError, Frame, FrameList
 from sgl_jax.data.targets import sparse_depth
 
@@ -145,6 +145,8 @@ def frame_example(
         # warp of their splatted depth map would drop most of them whenever it shrinks.
         pixels = warp_pixels(frame.sparse_pixels, frame.K, frame.cam_to_world, K, pose)
         depth = sparse_depth(pixels, frame.sparse_points, pose, image.shape[1::-1])
+    if rng is not None:
+        image, depth = cutout(image, depth, rng, config)
     return dict(
         image=image,
         K=K.astype(np.float32),
