@@ -264,8 +264,9 @@ def test_negative_crop_sizes_are_refused_at_once():
 
 
 def _erased_box(changed):
-    """(y0, y1, x0, x1) of the mask's bounding box, asserting the mask fills it."""
+    """(y0, y1, x0, x1) of the mask's bounding box, asserting the mask is not empty and fills it."""
     ys, xs = np.nonzero(changed)
+    assert len(ys), "no pixel changed"
     y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
     assert changed[y0:y1, x0:x1].all() and changed.sum() == (y1 - y0) * (x1 - x0)
     return y0, y1, x0, x1
@@ -275,7 +276,6 @@ def test_cutout_is_the_same_example_with_one_mean_coloured_box_without_depth(fra
     """The cutout's draws come after every other draw, so the example is the cutout-free one
     (same seed) except for one box of the image's mean colour whose depth is 0."""
     config = dataclasses.replace(CONFIG, aug_cutout_size=(0.25, 0.5))
-    erased = 0
     for step in range(6):
         plain = make_batch(frames, config, batch_size=3, seed=0, step=step)
         cut = make_batch(
@@ -286,21 +286,12 @@ def test_cutout_is_the_same_example_with_one_mean_coloured_box_without_depth(fra
         for slot in range(3):
             image, depth = plain["image"][slot], plain["depth"][slot]
             changed = np.any(image != cut["image"][slot], axis=-1) | (depth != cut["depth"][slot])
-            if not changed.any():  # the box's colour and depth happened to equal what was there
-                continue
-            erased += 1
-            y0, y1, x0, x1 = _erased_box(changed)
-            box = np.zeros(depth.shape, bool)
-            box[y0:y1, x0:x1] = True
+            y0, y1, x0, x1 = _erased_box(changed)  # every example gets its box at aug_cutout=1
             mean = np.round(image.reshape(-1, 3).astype(np.float64).mean(axis=0))
-            # the box's pixels are all the mean colour (the box may extend past `changed`
-            # only where a pixel already had that colour and no depth)
             assert np.all(cut["image"][slot][changed] == mean)
             assert np.all(cut["depth"][slot][changed] == 0.0)
-            np.testing.assert_array_equal(cut["image"][slot][~box], image[~box])
             assert 0.25 * 24 - 1 <= y1 - y0 <= 0.5 * 24 + 1
             assert 0.25 * 32 - 1 <= x1 - x0 <= 0.5 * 32 + 1
-    assert erased >= 12
 
 
 def test_cutout_probability_and_off_draws_nothing():
