@@ -49,6 +49,10 @@ class ModelConfig:
     # coordinate's receptive field is 17 + 16 * context_3x3 px: 113 px at 6 (the paper), which
     # is a fifth of a 640x480 frame's width but 70 % of a 160x120 one's (docs/DESIGN.md).
     context_3x3: int = 6
+    # Channel multiplier of the receptive branch's layers at 1/8 resolution (R1's last conv,
+    # R2, R3, the spatial block) and of the fusion; None keeps ``width``. These layers see
+    # 1/64 of the pixels, so widening them costs far less than widening the whole net.
+    head_width: float | None = None
 
     def __post_init__(self) -> None:
         if not 0 <= self.context_3x3 <= 6:
@@ -66,6 +70,8 @@ class ModelConfig:
             raise ValueError(f"dtype must be 'float32' or 'bfloat16', got {self.dtype!r}")
         if self.width <= 0:
             raise ValueError(f"width must be positive, got {self.width}")
+        if self.head_width is not None and self.head_width <= 0:
+            raise ValueError(f"head_width must be positive or None, got {self.head_width}")
 
 
 @dataclasses.dataclass(frozen=True)

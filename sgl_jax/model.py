@@ -11,7 +11,8 @@ branch: confidence block (3x3 convs 32 s1, 64 s2, 128 s2, 256 s2) and refinement
 128, 1x1 64, BReLU-1) giving Conf ``[h, w, 64]``. Fusion: concat(spatial, confidence block) ->
 1x1 512 ReLU -> 1x1 512 ReLU -> 3x3 conv to 3, plus the scene centre -> Coord ``[h, w, 3]``.
 ``h = H / 8``, ``w = W / 8``. Widths scale by ``ModelConfig.width`` except the 64 confidence
-channels and the 3 coordinate channels. Every ``nn.Conv`` is given
+channels and the 3 coordinate channels; the receptive branch's layers at 1/8 resolution and the
+fusion scale by ``ModelConfig.head_width`` where it is set. Every ``nn.Conv`` is given
 :func:`sgl_jax.conv_ops.conv_general_dilated` (XLA's forward, gradients rewritten to run faster on
 XLA:CPU, switched by ``SGL_CONV_GRADIENTS``); that module owns the convolutions themselves.
 """
@@ -150,26 +151,29 @@ class SGLNet(nn.Module):
         cfg = self.config
         dtype = jnp.dtype(cfg.dtype)
         c = functools.partial(scaled_channels, width=cfg.width)
+        head_width = cfg.width if cfg.head_width is None else cfg.head_width
+        h = functools.partial(scaled_channels, width=head_width)
         conv = functools.partial(_Conv, dtype=dtype)
         x = x.astype(dtype)
 
-        # Receptive branch.
+        # Receptive branch: the stem at width, everything from 1/8 resolution on at head width.
         r = x
-        for features, stride in ((32, 1), (64, 2), (128, 2), (256, 2)):
+        for features, stride in ((32, 1), (64, 2), (128, 2)):
             r = conv(c(features), 3, stride)(r)
+        r = conv(h(256), 3, 2)(r)
         r1 = r
         # kernel(i): the i-th of the six 3x3 convs at 1/8 resolution (ModelConfig.context_3x3).
         kernel = lambda i: 3 if i < cfg.context_3x3 else 1  # noqa: E731
-        r = conv(c(256), kernel(0))(r)
-        r = conv(c(256), 1)(r)
-        r = conv(c(256), kernel(1))(r)
+        r = conv(h(256), kernel(0))(r)
+        r = conv(h(256), 1)(r)
+        r = conv(h(256), kernel(1))(r)
         r2 = r + r1
-        r = conv(c(512), kernel(2))(r2)
-        r = conv(c(512), 1)(r)
-        r = conv(c(512), kernel(3))(r)
-        r = conv(c(512), kernel(4), relu=False)(r)
-        r = r + conv(c(512), 1, relu=False)(r2)
-        r = self._spatial_block(r, conv, c(512), dtype)
+        r = conv(h(512), kernel(2))(r2)
+        r = conv(h(512), 1)(r)
+        r = conv(h(512), kernel(3))(r)
+        r = conv(h(512), kernel(4), relu=False)(r)
+        r = r + conv(h(512), 1, relu=False)(r2)
+        r = self._spatial_block(r, conv, h(512), dtype)
 
         # Structure branch.
         s = x
@@ -187,8 +191,8 @@ class SGLNet(nn.Module):
 
         # Fusion.
         f = jnp.concatenate([r, s], axis=-1)
-        f = conv(c(512), 1)(f)
-        f = conv(c(512), 1)(f)
+        f = conv(h(512), 1)(f)
+        f = conv(h(512), 1)(f)
         coord_init = nn.initializers.variance_scaling(
             cfg.coord_init_scale**2, "fan_in", "truncated_normal"
         )
@@ -205,7 +209,8 @@ class SGLNet(nn.Module):
             return r
         if features % cfg.transformer_heads:
             raise ValueError(
-                f"transformer width {features} (width={cfg.width}) is not divisible by "
+                f"transformer width {features} (width={cfg.width}, head_width={cfg.head_width}) "
+                "is not divisible by "
                 f"transformer_heads={cfg.transformer_heads}"
             )
         batch, height, width, dim = r.shape

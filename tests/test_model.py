@@ -21,28 +21,32 @@ def tiny_params():
     return init_params(jax.random.PRNGKey(0), TINY)
 
 
-def _table_layers(width: float = 1.0, spatial_layers: int = 4):
-    """(k, c_in, c_out) of every conv, transcribed from the paper's architecture table."""
+def _table_layers(width: float = 1.0, spatial_layers: int = 4, head_width: float | None = None):
+    """(k, c_in, c_out) of every conv, transcribed from the paper's architecture table; the
+    receptive branch from its 1/8-resolution conv on, and the fusion, at ``head_width``."""
 
     def w(c):
         return max(8, int(round(c * width / 8.0)) * 8)
 
+    def h(c):
+        return max(8, int(round(c * (head_width or width) / 8.0)) * 8)
+
     return (
         # R1
-        [(3, 3, w(32)), (3, w(32), w(64)), (3, w(64), w(128)), (3, w(128), w(256))]
+        [(3, 3, w(32)), (3, w(32), w(64)), (3, w(64), w(128)), (3, w(128), h(256))]
         # R2
-        + [(3, w(256), w(256)), (1, w(256), w(256)), (3, w(256), w(256))]
+        + [(3, h(256), h(256)), (1, h(256), h(256)), (3, h(256), h(256))]
         # R3 and its 1x1 projection shortcut from R2
-        + [(3, w(256), w(512)), (1, w(512), w(512)), (3, w(512), w(512)), (3, w(512), w(512))]
-        + [(1, w(256), w(512))]
+        + [(3, h(256), h(512)), (1, h(512), h(512)), (3, h(512), h(512)), (3, h(512), h(512))]
+        + [(1, h(256), h(512))]
         # Spatial block
-        + [(1, w(512), w(512))] * spatial_layers
+        + [(1, h(512), h(512))] * spatial_layers
         # Confidence block
         + [(3, 3, w(32)), (3, w(32), w(64)), (3, w(64), w(128)), (3, w(128), w(256))]
         # Refinement block (64 channels = 8x8 patch pixels, never scaled)
         + [(1, w(256), w(128)), (1, w(128), 64)]
         # Fusion (S1): concat(spatial 512, confidence block 256)
-        + [(1, w(512) + w(256), w(512)), (1, w(512), w(512)), (3, w(512), 3)]
+        + [(1, h(512) + w(256), h(512)), (1, h(512), h(512)), (3, h(512), 3)]
     )
 
 
@@ -70,6 +74,26 @@ def test_paper_default_count_value():
 @pytest.mark.parametrize("width", [0.125, 0.25, 0.5])
 def test_width_scaling(width):
     assert _abstract_count(ModelConfig(width=width)) == _count(_table_layers(width))
+
+
+@pytest.mark.parametrize("head_width", [0.125, 0.5, 0.75])
+def test_head_width_scales_the_layers_at_one_eighth_resolution(head_width):
+    config = ModelConfig(width=0.25, head_width=head_width)
+    assert _abstract_count(config) == _count(_table_layers(0.25, head_width=head_width))
+    assert _abstract_count(config) != _abstract_count(ModelConfig(width=0.25))
+
+
+def test_head_width_keeps_the_output_contract():
+    params = init_params(jax.random.PRNGKey(0), dataclasses.replace(TINY, head_width=0.25))
+    images = jax.random.randint(jax.random.PRNGKey(1), (2, 32, 48, 3), 0, 256).astype(jnp.uint8)
+    coords, conf = jax.jit(apply)(params, images)
+    assert coords.shape == (2, 4, 6, 3) and conf.shape == (2, 4, 6, 64)
+    assert np.isfinite(np.asarray(coords)).all()
+
+
+def test_head_width_must_be_positive():
+    with pytest.raises(ValueError, match="head_width"):
+        ModelConfig(head_width=0.0)
 
 
 @pytest.mark.parametrize("size", [(32, 48), (16, 16), (40, 24)])
