@@ -56,6 +56,11 @@ class TorchSGL(nn.Module):
             raise ValueError(
                 f"the PyTorch twin covers spatial_block='conv' only, got {config.spatial_block!r}"
             )
+        if config.head_width not in (None, config.width):
+            raise ValueError(
+                f"the PyTorch twin has one width; got head_width={config.head_width} "
+                f"beside width={config.width}"
+            )
         self.leak = config.brelu_leak
         c256, c512 = scaled_channels(256, config.width), scaled_channels(512, config.width)
         self.r1, r1_out = _stem(config.width)

@@ -46,6 +46,12 @@ def test_twin_rejects_transformer_spatial_block():
 
 
 @needs_torch
+def test_twin_rejects_a_separate_head_width():
+    with pytest.raises(ValueError, match="head_width"):
+        torch_twin.build(ModelConfig(width=0.25, head_width=0.5))
+
+
+@needs_torch
 @pytest.mark.parametrize("size", [(16, 24), (40, 32)])
 def test_twin_computes_what_the_flax_model_computes(size):
     config = ModelConfig(width=0.125, spatial_layers=2)
