@@ -210,8 +210,7 @@ class SGLNet(nn.Module):
         if features % cfg.transformer_heads:
             raise ValueError(
                 f"transformer width {features} (width={cfg.width}, head_width={cfg.head_width}) "
-                "is not divisible by "
-                f"transformer_heads={cfg.transformer_heads}"
+                f"is not divisible by transformer_heads={cfg.transformer_heads}"
             )
         batch, height, width, dim = r.shape
         pe = sinusoidal_position_encoding(height, width, dim).astype(dtype)
