@@ -53,6 +53,10 @@ class ModelConfig:
     # R2, R3, the spatial block) and of the fusion; None keeps ``width``. These layers see
     # 1/64 of the pixels, so widening them costs far less than widening the whole net.
     head_width: float | None = None
+    # Dropout rate on the 1/8-resolution feature map the fusion reads (the receptive and the
+    # structure branch concatenated), in stage-1 steps only (stage 2's loss must see the points
+    # its host RANSAC saw); 0 (the paper) turns it off.
+    feature_dropout: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0 <= self.context_3x3 <= 6:
@@ -72,6 +76,8 @@ class ModelConfig:
             raise ValueError(f"width must be positive, got {self.width}")
         if self.head_width is not None and self.head_width <= 0:
             raise ValueError(f"head_width must be positive or None, got {self.head_width}")
+        if not 0 <= self.feature_dropout < 1:
+            raise ValueError(f"feature_dropout must be in [0, 1), got {self.feature_dropout}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -140,14 +140,15 @@ class _TransformerLayer(nn.Module):
 
 
 class SGLNet(nn.Module):
-    """The SGL network; ``__call__(x [B, H, W, 3] normalised) -> (offsets [B, h, w, P, 3],
+    """The SGL network; ``__call__(x [B, H, W, 3] normalised, train) -> (offsets [B, h, w, P, 3],
     conf [B, h, w, 64])``, both float32, P = 64 with ``pixel_points`` (one point per pixel of
-    the patch) else 1. Offsets are relative to the scene centre."""
+    the patch) else 1. Offsets are relative to the scene centre. ``train`` turns on
+    ``feature_dropout`` (then ``apply`` needs a ``"dropout"`` rng where the rate is > 0)."""
 
     config: ModelConfig
 
     @nn.compact
-    def __call__(self, x):
+    def __call__(self, x, train: bool = False):
         cfg = self.config
         dtype = jnp.dtype(cfg.dtype)
         c = functools.partial(scaled_channels, width=cfg.width)
@@ -191,6 +192,7 @@ class SGLNet(nn.Module):
 
         # Fusion.
         f = jnp.concatenate([r, s], axis=-1)
+        f = nn.Dropout(cfg.feature_dropout, deterministic=not train)(f)
         f = conv(h(512), 1)(f)
         f = conv(h(512), 1)(f)
         coord_init = nn.initializers.variance_scaling(
@@ -261,13 +263,17 @@ def init_params(
     )
 
 
-def apply_pixel_points(params: SGLParams, images: jax.Array) -> tuple[jax.Array, jax.Array]:
+def apply_pixel_points(
+    params: SGLParams, images: jax.Array, dropout_key: jax.Array | None = None
+) -> tuple[jax.Array, jax.Array]:
     """Every predicted point ``[B, h, w, P, 3]`` (world metres) and Conf ``[B, h, w, 64]``.
 
     ``P`` is 64 (the point of each pixel of the patch, channel order as Conf's) with
     ``ModelConfig.pixel_points``, else 1 (the paper's one point per patch). ``images``:
     ``[B, H, W, 3]`` uint8 or float in [0, 255]; H and W multiples of 8. Training uses this
-    form; everything that pairs points with keypoints uses :func:`apply`.
+    form, with a ``dropout_key`` (a PRNG key) that draws ``ModelConfig.feature_dropout``'s
+    mask; without one the net is deterministic, as at test time. Everything that pairs points
+    with keypoints uses :func:`apply`.
     """
     patch = params.config.patch_size
     chex.assert_rank(images, 4)
@@ -277,8 +283,12 @@ def apply_pixel_points(params: SGLParams, images: jax.Array) -> tuple[jax.Array,
             f"images must be [B, H, W, 3] with H, W positive multiples of {patch}, "
             f"got {images.shape}"
         )
+    train = dropout_key is not None
     offsets, conf = SGLNet(params.config).apply(
-        params.variables, normalize_images(images, params.config)
+        params.variables,
+        normalize_images(images, params.config),
+        train,
+        rngs={"dropout": dropout_key} if train else None,
     )
     return offsets + params.scene_center, conf
 

@@ -8,7 +8,8 @@ the initial poses and inliers, then a jitted loss/grad step with the differentia
 (``pose.py``), L_angle + beta L_trans + gamma L_BA over bundles (``bundles.py``) and the stage-1
 loss kept as a regulariser.
 
-Randomness: the steps draw no random numbers (they take no PRNG key). Everything random in a
+Randomness: the one random draw inside a step is stage 1's ``ModelConfig.feature_dropout``
+mask, from a key that the step derives from (seed, step) itself. Everything else random in a
 run is NumPy's, seeded by (seed, step): the data order and the augmentation
 (:mod:`sgl_jax.data.pipeline`) and the stage-2 anchors
 (:class:`~sgl_jax.data.bundle_batches.BundleBatches`); the initial weights come from
@@ -196,10 +197,19 @@ def start_stage(
     return state.replace(opt_state=opt_state, tx=tx, schedule=_global_schedule(config, stage))
 
 
+# Folded into PRNGKey(seed) so the dropout masks never reuse the initial weights' key.
+_DROPOUT_STREAM = 1
+
+
 def _stage1_loss(
     variables: dict, params: model.SGLParams, batch: dict, config: Config, step: jax.Array
 ):
-    pred = model.apply_pixel_points(params.replace(variables=variables), batch["image"])
+    dropout_key = jax.random.fold_in(
+        jax.random.fold_in(jax.random.PRNGKey(config.train.seed), _DROPOUT_STREAM), step
+    )
+    pred = model.apply_pixel_points(
+        params.replace(variables=variables), batch["image"], dropout_key
+    )
     weight = losses.depth_repro_weight_at(config.loss, step, config.train.stage1_steps)
     batch = targets.batch_targets(batch, config.model.patch_size)
     loss, metrics = losses.stage1_loss(pred, batch, config.loss, weight)

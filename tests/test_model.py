@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -94,6 +95,65 @@ def test_head_width_keeps_the_output_contract():
 def test_head_width_must_be_positive():
     with pytest.raises(ValueError, match="head_width"):
         ModelConfig(head_width=0.0)
+
+
+def test_feature_dropout_drops_fusion_inputs_with_a_key_only():
+    config = dataclasses.replace(TINY, feature_dropout=0.5)
+    params = init_params(jax.random.PRNGKey(0), config)
+    images = jax.random.randint(jax.random.PRNGKey(1), (2, 32, 48, 3), 0, 256).astype(jnp.uint8)
+    run = jax.jit(model.apply_pixel_points)
+    plain = run(params, images)
+    same_weights = init_params(jax.random.PRNGKey(0), TINY)
+    # Without a key the net is the deterministic one, as without dropout at all.
+    for a, b in zip(plain, run(same_weights, images), strict=True):
+        np.testing.assert_array_equal(a, b)
+    key_a, key_b = jax.random.PRNGKey(2), jax.random.PRNGKey(3)
+    dropped_a, dropped_b = run(params, images, key_a), run(params, images, key_a)
+    np.testing.assert_array_equal(dropped_a[0], dropped_b[0])
+    assert not np.allclose(dropped_a[0], plain[0])
+    assert not np.allclose(dropped_a[0], run(params, images, key_b)[0])
+    # The confidence branch does not read the dropped map.
+    np.testing.assert_array_equal(dropped_a[1], plain[1])
+    # At rate 0 a key changes nothing.
+    for a, b in zip(plain, run(same_weights, images, key_a), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_feature_dropout_is_inverted_dropout_on_the_fusion_input():
+    """Independent check: capture the first fusion conv's input and compare it with the
+    concatenated branch outputs masked and scaled by 1 / (1 - rate) by hand."""
+    rate = 0.25
+    config = dataclasses.replace(TINY, feature_dropout=rate)
+    params = init_params(jax.random.PRNGKey(0), config)
+    images = jax.random.randint(jax.random.PRNGKey(1), (1, 32, 48, 3), 0, 256).astype(jnp.uint8)
+    x = model.normalize_images(images, config)
+    net = model.SGLNet(config)
+
+    def fusion_input(train):
+        _, state = net.apply(
+            params.variables,
+            x,
+            train,
+            rngs={"dropout": jax.random.PRNGKey(5)} if train else None,
+            capture_intermediates=lambda mdl, _: isinstance(mdl, nn.Dropout),
+            mutable=["intermediates"],
+        )
+        (value,) = jax.tree_util.tree_leaves(state["intermediates"])
+        return np.asarray(value)
+
+    kept, full = fusion_input(True), fusion_input(False)
+    nonzero = full != 0
+    survived = kept[nonzero] != 0
+    np.testing.assert_allclose(
+        kept[nonzero][survived], full[nonzero][survived] / (1 - rate), rtol=1e-6
+    )
+    assert abs(1 - survived.mean() - rate) < 0.05, survived.mean()
+
+
+def test_feature_dropout_rate_is_checked():
+    for rate in (-0.1, 1.0):
+        with pytest.raises(ValueError, match="feature_dropout"):
+            ModelConfig(feature_dropout=rate)
 
 
 @pytest.mark.parametrize("size", [(32, 48), (16, 16), (40, 24)])

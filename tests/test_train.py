@@ -136,6 +136,28 @@ def test_stage1_steps_lower_the_loss(tiny):
 
 
 @pytest.mark.slow
+def test_stage1_dropout_masks_follow_seed_and_step(tiny):
+    scene, config, _ = tiny
+    frames = scene.split("train")
+    config = dataclasses.replace(
+        config, model=dataclasses.replace(config.model, feature_dropout=0.5)
+    )
+    batch = pipeline.make_batch(frames, config.data, 2, seed=0, step=0)
+
+    def first_loss(config):
+        _, metrics = train.train_step_stage1(_state(config, frames), batch, config)
+        return float(metrics["loss"])
+
+    reseeded = dataclasses.replace(config, train=dataclasses.replace(config.train, seed=1))
+    undropped = dataclasses.replace(
+        config, model=dataclasses.replace(config.model, feature_dropout=0.0)
+    )
+    # Same (seed, step): the same mask, so a resumed run repeats an unbroken one.
+    assert first_loss(config) == first_loss(config)
+    assert first_loss(reseeded) != first_loss(config) != first_loss(undropped)
+
+
+@pytest.mark.slow
 def test_stage2_batches_and_steps_lower_the_loss(tiny, tmp_path):
     scene, config, _ = tiny
     frames = scene.split("train")
