@@ -61,6 +61,10 @@ class TorchSGL(nn.Module):
                 f"the PyTorch twin has one width; got head_width={config.head_width} "
                 f"beside width={config.width}"
             )
+        if config.feature_dropout:
+            raise ValueError(
+                f"the PyTorch twin has no dropout; got feature_dropout={config.feature_dropout}"
+            )
         self.leak = config.brelu_leak
         c256, c512 = scaled_channels(256, config.width), scaled_channels(512, config.width)
         self.r1, r1_out = _stem(config.width)

@@ -52,6 +52,12 @@ def test_twin_rejects_a_separate_head_width():
 
 
 @needs_torch
+def test_twin_rejects_feature_dropout():
+    with pytest.raises(ValueError, match="feature_dropout"):
+        torch_twin.build(ModelConfig(width=0.25, feature_dropout=0.1))
+
+
+@needs_torch
 @pytest.mark.parametrize("size", [(16, 24), (40, 32)])
 def test_twin_computes_what_the_flax_model_computes(size):
     config = ModelConfig(width=0.125, spatial_layers=2)
