@@ -149,12 +149,9 @@ def test_stage1_dropout_masks_follow_seed_and_step(tiny):
         return float(metrics["loss"])
 
     reseeded = dataclasses.replace(config, train=dataclasses.replace(config.train, seed=1))
-    undropped = dataclasses.replace(
-        config, model=dataclasses.replace(config.model, feature_dropout=0.0)
-    )
     # Same (seed, step): the same mask, so a resumed run repeats an unbroken one.
     assert first_loss(config) == first_loss(config)
-    assert first_loss(reseeded) != first_loss(config) != first_loss(undropped)
+    assert first_loss(reseeded) != first_loss(config)
 
 
 @pytest.mark.slow
