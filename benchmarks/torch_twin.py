@@ -61,6 +61,8 @@ class TorchSGL(nn.Module):
                 f"the PyTorch twin has one width; got head_width={config.head_width} "
                 f"beside width={config.width}"
             )
+        if config.pixel_points:
+            raise ValueError("the PyTorch twin predicts one point per patch; got pixel_points=True")
         if config.feature_dropout:
             raise ValueError(
                 f"the PyTorch twin has no dropout; got feature_dropout={config.feature_dropout}"
@@ -68,12 +70,16 @@ class TorchSGL(nn.Module):
         self.leak = config.brelu_leak
         c256, c512 = scaled_channels(256, config.width), scaled_channels(512, config.width)
         self.r1, r1_out = _stem(config.width)
-        self.r2 = nn.Sequential(_conv(r1_out, c256, 3), _conv(c256, c256, 1), _conv(c256, c256, 3))
+        # kernel(i): the i-th of the six 3x3 convs at 1/8 resolution, as in SGLNet.
+        kernel = lambda i: 3 if i < config.context_3x3 else 1  # noqa: E731
+        self.r2 = nn.Sequential(
+            _conv(r1_out, c256, kernel(0)), _conv(c256, c256, 1), _conv(c256, c256, kernel(1))
+        )
         self.r3 = nn.Sequential(
-            _conv(c256, c512, 3),
+            _conv(c256, c512, kernel(2)),
             _conv(c512, c512, 1),
-            _conv(c512, c512, 3),
-            _conv(c512, c512, 3, relu=False),
+            _conv(c512, c512, kernel(3)),
+            _conv(c512, c512, kernel(4), relu=False),
         )
         self.r3_shortcut = _conv(c256, c512, 1, relu=False)
         self.spatial = nn.Sequential(*[_conv(c512, c512, 1) for _ in range(config.spatial_layers)])
@@ -85,7 +91,7 @@ class TorchSGL(nn.Module):
         self.fusion = nn.Sequential(
             _conv(c512 + s_out, c512, 1),
             _conv(c512, c512, 1),
-            _conv(c512, COORD_CHANNELS, 3, relu=False),
+            _conv(c512, COORD_CHANNELS, kernel(5), relu=False),
         )
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -32,8 +32,12 @@ def _shapes_param_count(config: ModelConfig) -> int:
 @needs_torch
 @pytest.mark.parametrize(
     "config",
-    [ModelConfig(), ModelConfig(width=0.25), ModelConfig(width=0.1, spatial_layers=6)],
-    ids=["paper", "cpu", "narrow-s6"],
+    [
+        ModelConfig(),
+        cases.model_config("cpu", smoke=False),
+        ModelConfig(width=0.1, spatial_layers=6, context_3x3=0),
+    ],
+    ids=["paper", "cpu-preset", "narrow-s6-no3x3"],
 )
 def test_twin_has_the_flax_parameter_count(config):
     assert torch_twin.param_count(torch_twin.build(config)) == _shapes_param_count(config)
@@ -52,15 +56,21 @@ def test_twin_rejects_a_separate_head_width():
 
 
 @needs_torch
+def test_twin_rejects_pixel_points():
+    with pytest.raises(ValueError, match="pixel_points"):
+        torch_twin.build(ModelConfig(width=0.25, pixel_points=True))
+
+
+@needs_torch
 def test_twin_rejects_feature_dropout():
     with pytest.raises(ValueError, match="feature_dropout"):
         torch_twin.build(ModelConfig(width=0.25, feature_dropout=0.1))
 
 
 @needs_torch
-@pytest.mark.parametrize("size", [(16, 24), (40, 32)])
-def test_twin_computes_what_the_flax_model_computes(size):
-    config = ModelConfig(width=0.125, spatial_layers=2)
+@pytest.mark.parametrize("size,context_3x3", [((16, 24), 6), ((40, 32), 6), ((40, 32), 3)])
+def test_twin_computes_what_the_flax_model_computes(size, context_3x3):
+    config = ModelConfig(width=0.125, spatial_layers=2, context_3x3=context_3x3)
     params = cases.random_params(config, seed=1)
     images = np.random.default_rng(0).integers(0, 256, (2, *size, 3), dtype=np.uint8)
     coords, conf = jax.jit(model.apply)(params, jnp.asarray(images))
@@ -71,6 +81,18 @@ def test_twin_computes_what_the_flax_model_computes(size):
     np.testing.assert_allclose(t_coords.permute(0, 2, 3, 1).numpy(), coords, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(t_conf.permute(0, 2, 3, 1).numpy(), conf, rtol=1e-4, atol=1e-5)
     assert coords.shape == (2, size[0] // 8, size[1] // 8, 3)
+
+
+@needs_torch
+def test_twin_does_the_work_of_the_preset_net():
+    # The speed ratios compare the two frameworks on the presets' own net: the twin's conv
+    # FLOPs must be what XLA counts for the Flax forward (plus its few elementwise ops).
+    config = cases.model_config("cpu", smoke=False)
+    params = cases.random_params(config)
+    images = jnp.zeros((1, 32, 48, 3), jnp.uint8)
+    flops = jax.jit(model.apply).lower(params, images).compile().cost_analysis()["flops"]
+    convs = _conv_flops(config, 32, 48)
+    assert convs <= flops <= 1.2 * convs
 
 
 def _in_bounds_taps(size: int, kernel: int, stride: int, pad: int) -> int:
