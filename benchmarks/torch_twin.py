@@ -3,17 +3,26 @@
 Same layers, widths, paddings, activations and width scaling as ``sgl_jax.model.SGLNet`` (conv
 spatial block; the transformer variant is not twinned), run in channels_last (NHWC in memory),
 so a PyTorch-vs-JAX timing compares the same arithmetic. ``tests/test_benchmarks.py`` checks
-that the twin's parameter count equals the Flax model's for several configs.
+that the twin's parameter count equals the Flax model's for several configs, its outputs
+equal the Flax model's, and its conv FLOPs on the 7-Scenes CPU preset's net match XLA's.
 """
 
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 import torch
 from torch import nn
 
 from sgl_jax.config import ModelConfig
-from sgl_jax.model import BRELU_MARGIN, CONF_CHANNELS, COORD_CHANNELS, scaled_channels
+from sgl_jax.model import (
+    BRELU_MARGIN,
+    CONF_CHANNELS,
+    COORD_CHANNELS,
+    context_kernel,
+    scaled_channels,
+)
 
 
 class _BReLU1(torch.autograd.Function):
@@ -70,8 +79,7 @@ class TorchSGL(nn.Module):
         self.leak = config.brelu_leak
         c256, c512 = scaled_channels(256, config.width), scaled_channels(512, config.width)
         self.r1, r1_out = _stem(config.width)
-        # kernel(i): the i-th of the six 3x3 convs at 1/8 resolution, as in SGLNet.
-        kernel = lambda i: 3 if i < config.context_3x3 else 1  # noqa: E731
+        kernel = functools.partial(context_kernel, config)
         self.r2 = nn.Sequential(
             _conv(r1_out, c256, kernel(0)), _conv(c256, c256, 1), _conv(c256, c256, kernel(1))
         )

@@ -45,6 +45,12 @@ def scaled_channels(channels: int, width: float) -> int:
     return max(8, int(round(channels * width / 8.0)) * 8)
 
 
+def context_kernel(config: ModelConfig, index: int) -> int:
+    """Kernel size (3 or 1) of the ``index``-th (0..5) of the six 3x3 convs at 1/8 resolution:
+    the first ``config.context_3x3`` keep 3x3, the rest are 1x1."""
+    return 3 if index < config.context_3x3 else 1
+
+
 @functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
 def brelu1(x: jax.Array, leak: float) -> jax.Array:
     """BReLU-1: clip to ``[0, 1 - 1e-6]``; the gradient outside the range is ``leak``, not 0.
@@ -163,8 +169,7 @@ class SGLNet(nn.Module):
             r = conv(c(features), 3, stride)(r)
         r = conv(h(256), 3, 2)(r)
         r1 = r
-        # kernel(i): the i-th of the six 3x3 convs at 1/8 resolution (ModelConfig.context_3x3).
-        kernel = lambda i: 3 if i < cfg.context_3x3 else 1  # noqa: E731
+        kernel = functools.partial(context_kernel, cfg)
         r = conv(h(256), kernel(0))(r)
         r = conv(h(256), 1)(r)
         r = conv(h(256), kernel(1))(r)

@@ -139,19 +139,25 @@ def test_stage1_steps_lower_the_loss(tiny):
 def test_stage1_dropout_masks_follow_seed_and_step(tiny):
     scene, config, _ = tiny
     frames = scene.split("train")
+    # A constant reprojection weight: at fixed weights and batch, only the mask can make the
+    # loss depend on the step (the learning rate acts after the loss is taken).
     config = dataclasses.replace(
-        config, model=dataclasses.replace(config.model, feature_dropout=0.5)
+        config,
+        model=dataclasses.replace(config.model, feature_dropout=0.5),
+        loss=dataclasses.replace(config.loss, depth_repro_weight_late=None),
     )
     batch = pipeline.make_batch(frames, config.data, 2, seed=0, step=0)
 
-    def first_loss(config):
-        _, metrics = train.train_step_stage1(_state(config, frames), batch, config)
+    def loss_at(config, step=0):
+        state = _state(config, frames)
+        _, metrics = train.train_step_stage1(state.replace(step=state.step + step), batch, config)
         return float(metrics["loss"])
 
     reseeded = dataclasses.replace(config, train=dataclasses.replace(config.train, seed=1))
     # Same (seed, step): the same mask, so a resumed run repeats an unbroken one.
-    assert first_loss(config) == first_loss(config)
-    assert first_loss(reseeded) != first_loss(config)
+    assert loss_at(config) == loss_at(config)
+    assert loss_at(config, step=1) != loss_at(config)
+    assert loss_at(reseeded) != loss_at(config)
 
 
 @pytest.mark.slow
