@@ -56,7 +56,7 @@ class Context:
     real_steps: bool = True  # also time sgl_jax.train's steps (not only the twin step)
     peak_size: int = 2048  # matmul timed in every alternation: the peak under the same load
     lead_in: bool = True  # an untimed call before each timed one (off in smoke runs)
-    conv_ab: bool = False  # train cases: also time the steps with XLA's own conv gradients
+    conv_ab: bool = False  # train and forward cases: also time them with SGL_CONV_REWRITES=off
 
     def alternate(self, fns: dict[str, Callable[[], object]]) -> dict[str, list[float]]:
         """:func:`time_alternating` of ``fns`` plus a fp32 NumPy matmul ("peak") in the loop."""
@@ -291,22 +291,22 @@ def default_train_step(params: model.SGLParams, shape: Shape):
 
 
 @contextlib.contextmanager
-def conv_gradients(choice: str):
-    """Traces inside use ``SGL_CONV_GRADIENTS=choice`` (``conv_ops.conv_gradient_rewrites``).
+def conv_rewrites(choice: str):
+    """Traces inside use ``SGL_CONV_REWRITES=choice`` (``conv_ops.conv_rewrites``).
 
     jit caches traces, so the caches are cleared on entry and exit: functions compiled inside
     keep the choice, functions traced later get the previous setting again.
     """
-    previous = os.environ.get(conv_ops.CONV_GRADIENTS_ENV)
-    os.environ[conv_ops.CONV_GRADIENTS_ENV] = choice
+    previous = os.environ.get(conv_ops.CONV_REWRITES_ENV)
+    os.environ[conv_ops.CONV_REWRITES_ENV] = choice
     jax.clear_caches()
     try:
         yield
     finally:
         if previous is None:
-            os.environ.pop(conv_ops.CONV_GRADIENTS_ENV)
+            os.environ.pop(conv_ops.CONV_REWRITES_ENV)
         else:
-            os.environ[conv_ops.CONV_GRADIENTS_ENV] = previous
+            os.environ[conv_ops.CONV_REWRITES_ENV] = previous
         jax.clear_caches()
 
 
@@ -315,24 +315,48 @@ def run_forward(ctx: Context, shape: Shape) -> list[dict]:
     params = random_params(cfg)
     images_np = synthetic_batch(shape)["image"]
     images = jnp.asarray(images_np)
-    compiled = jax.jit(model.apply).lower(params, images).compile()
-    fns = {"jax": lambda: jax.block_until_ready(compiled(params, images))}
+    compiled = {"jax": jax.jit(model.apply).lower(params, images).compile()}
+    if ctx.conv_ab:
+        with conv_rewrites("off"):
+            compiled["xla_convs"] = jax.jit(model.apply).lower(params, images).compile()
+    fns = {
+        name: functools.partial(lambda fn: jax.block_until_ready(fn(params, images)), fn)
+        for name, fn in compiled.items()
+    }
     torch = torch_or_skip(ctx)
     if torch is not None:
         fns["torch"] = torch_forward_fn(torch, cfg, images_np)
     times = ctx.alternate(fns)
-    return [
+    peak = ctx.peak_from(times)
+    rows = [
         result(
             f"forward/{shape.tag}",
             ctx,
             times["jax"],
             times.get("torch"),
-            xla_flops(compiled),
+            xla_flops(compiled["jax"]),
             items=shape.batch,
-            peak_gflops=ctx.peak_from(times),
+            peak_gflops=peak,
             unit="ms per batch",
         )
     ]
+    if "xla_convs" in compiled:
+        rows.append(
+            result(
+                f"forward_xla_convs/{shape.tag}",
+                ctx,
+                times["xla_convs"],
+                times.get("torch"),
+                xla_flops(compiled["xla_convs"]),
+                items=shape.batch,
+                peak_gflops=peak,
+                unit="ms per batch",
+                note="forward with SGL_CONV_REWRITES=off (XLA's own image-layer conv), "
+                "in the same alternation",
+                rewrites_speedup=median(times["xla_convs"]) / median(times["jax"]),
+            )
+        )
+    return rows
 
 
 def run_train(ctx: Context, shape: Shape) -> list[dict]:
@@ -352,7 +376,7 @@ def run_train(ctx: Context, shape: Shape) -> list[dict]:
         stage1, fns["stage1"] = stage1_step(train, params, batch_np)
         flops["stage1"] = xla_flops(stage1)
     if ctx.conv_ab:
-        with conv_gradients("off"):
+        with conv_rewrites("off"):
             step, carry = jax_twin_step(params, images)
             twin_xla = step.lower(*carry, images).compile()
             fns["twin_xla_grads"] = Carry(twin_xla, carry, images)
@@ -405,7 +429,7 @@ def run_train(ctx: Context, shape: Shape) -> list[dict]:
                     items=shape.batch,
                     peak_gflops=peak,
                     unit="ms per step",
-                    note=f"train_{kind} with SGL_CONV_GRADIENTS=off (XLA's own conv gradients), "
+                    note=f"train_{kind} with SGL_CONV_REWRITES=off (XLA's own conv gradients), "
                     "in the same alternation",
                     rewrites_speedup=median(times[f"{kind}_xla_grads"]) / median(times[kind]),
                 )

@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument(
         "--conv-ab",
         action="store_true",
-        help="train cases: also time the steps with SGL_CONV_GRADIENTS=off in the same run",
+        help="train and forward cases: also time them with SGL_CONV_REWRITES=off in the same run",
     )
     parser.add_argument(
         "--no-xla-config", action="store_true", help="keep XLA's default flags (for comparisons)"
@@ -194,7 +194,7 @@ def main(argv: list[str] | None = None) -> dict:
         "machine": platform.processor() or platform.machine(),
         "cpu": timing.cpu_info(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
-        "conv_gradients": os.environ.get("SGL_CONV_GRADIENTS", "auto"),
+        "conv_rewrites": os.environ.get("SGL_CONV_REWRITES", "auto"),
         "matmul_peak_gflops": peak,
         "load_avg_start": load_start,
         "load_avg_end": timing.load_average(),

@@ -1,11 +1,12 @@
-"""Convolutions with XLA's forward and gradients rewritten to run faster on XLA:CPU.
+"""Convolutions rewritten to run faster on XLA:CPU: the image layer's forward, the gradients.
 
 Owns :func:`conv_general_dilated`, the drop-in ``lax.conv_general_dilated`` that every
-``nn.Conv`` of :mod:`sgl_jax.model` is given, the two ``jax.custom_vjp`` convolutions it routes
-to (:func:`conv_stride1`: an explicit weight-gradient conv; :func:`stride2_conv`: a
-space-to-depth backward) and the switch :func:`conv_gradient_rewrites` (environment variable
-``SGL_CONV_GRADIENTS``). Values and parameter trees are those of plain ``nn.Conv``; only the
-traced gradients differ, and they equal XLA's to rounding (tests/test_conv_ops.py). Measured in
+``nn.Conv`` of :mod:`sgl_jax.model` is given, the three ``jax.custom_vjp`` convolutions it
+routes to (:func:`conv_stride1`: an explicit weight-gradient conv; :func:`stride2_conv`: a
+space-to-depth backward; :func:`tap_sum_conv`: the 3-channel image layer's forward as a fused
+sum of taps when it is not differentiated) and the switch :func:`conv_rewrites` (environment
+variable ``SGL_CONV_REWRITES``). Values and parameter trees are those of plain ``nn.Conv``, and
+values and gradients equal XLA's to rounding (tests/test_conv_ops.py). Measured in
 docs/PERFORMANCE.md (``python -m benchmarks.conv_layers``). Pure JAX: no Flax, no config.
 """
 
@@ -23,6 +24,10 @@ _STRIDE2_MAX_INPUT_CHANNELS = 128  # space-to-depth gradients only below this (m
 # XLA's own gradients were faster at 32x40 and 16x20 (1280 and 320 px), the space-to-depth
 # ones at 64x80 (5120 px) and at the 60x80 of whole 160x120 frames (docs/PERFORMANCE.md).
 _STRIDE2_MIN_INPUT_PIXELS = 2500
+# Stride-1 convs with at most this many input channels take the tap-sum forward: measured on
+# the image layer (3 channels, 3x3, to 8 and to 32 outputs); a sum of kh * kw * C terms is
+# not a good idea for wide inputs.
+_TAP_SUM_MAX_INPUT_CHANNELS = 3
 
 
 def _nhwc_dimensions(lhs_shape, rhs_shape):
@@ -59,6 +64,42 @@ def _conv_stride1_bwd(padding, residuals, dy):
 
 
 conv_stride1.defvjp(_conv_stride1_fwd, _conv_stride1_bwd)
+
+
+def _tap_sum(x: jax.Array, w: jax.Array, padding: tuple) -> jax.Array:
+    # One term per (row, column, input channel) of the kernel: a shifted input channel times
+    # that tap's row of output weights. Accumulated in float32 at least, as the conv does.
+    accumulate = jnp.promote_types(x.dtype, jnp.float32)
+    x_pad = jnp.pad(x, ((0, 0), *padding, (0, 0))).astype(accumulate)
+    kernel = w.astype(accumulate)
+    kh, kw, channels, _ = w.shape
+    height = x_pad.shape[1] - kh + 1
+    width = x_pad.shape[2] - kw + 1
+    terms = (
+        x_pad[:, i : i + height, j : j + width, c : c + 1] * kernel[i, j, c]
+        for i in range(kh)
+        for j in range(kw)
+        for c in range(channels)
+    )
+    return sum(terms).astype(jnp.result_type(x.dtype, w.dtype))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def tap_sum_conv(x: jax.Array, w: jax.Array, padding: tuple) -> jax.Array:
+    """A stride-1 NHWC conv of an input with few channels (the image layer's three): without
+    differentiation the sum of its ``kh * kw * C`` taps, each a shifted input channel times
+    one row of the kernel; differentiated, exactly :func:`conv_stride1`.
+
+    XLA fuses the sum into one elementwise loop, where its conv kernel handles three input
+    channels badly: the image layer's forward ran 4-6x faster on the AVX-512 AMD EPYC kind
+    (docs/PERFORMANCE.md, session 30). Not in training: there XLA fuses the sum into each
+    consumer of the layer's output, the backward's relayouts and activation masks among them,
+    and so computes it three times, which cost more than the forward saved.
+    """
+    return _tap_sum(x, w, padding)
+
+
+tap_sum_conv.defvjp(_conv_stride1_fwd, _conv_stride1_bwd)
 
 
 def stride2_conv_s2d(x: jax.Array, w: jax.Array) -> jax.Array:
@@ -101,24 +142,24 @@ def _stride2_conv_bwd(residuals, dy):
 stride2_conv.defvjp(_stride2_conv_fwd, _stride2_conv_bwd)
 
 
-CONV_GRADIENTS_ENV = "SGL_CONV_GRADIENTS"
-CONV_GRADIENTS_CHOICES = ("auto", "on", "off")
+CONV_REWRITES_ENV = "SGL_CONV_REWRITES"
+CONV_REWRITES_CHOICES = ("auto", "on", "off")
 
 
-def conv_gradient_rewrites() -> bool:
-    """Whether convs traced now take the rewritten gradients (``conv_general_dilated``).
+def conv_rewrites() -> bool:
+    """Whether convs traced now take the rewrites of ``conv_general_dilated``.
 
-    ``SGL_CONV_GRADIENTS``: ``auto`` (default) rewrites on the CPU backend only (measured
-    there; cuDNN has its own gradients), ``on`` everywhere, ``off`` never (XLA's own
-    gradients). Read when a function is traced: set it before the first jit call (or call
-    ``jax.clear_caches()`` after changing it). An environment variable rather than a
+    ``SGL_CONV_REWRITES``: ``auto`` (default) rewrites on the CPU backend only (measured
+    there; cuDNN has its own kernels and gradients), ``on`` everywhere, ``off`` never (XLA's
+    own convs and gradients). Read when a function is traced: set it before the first jit
+    call (or call ``jax.clear_caches()`` after changing it). An environment variable rather than a
     ``ModelConfig`` field because it changes speed, not the network, so checkpoints must not
     depend on it.
     """
-    choice = os.environ.get(CONV_GRADIENTS_ENV, "auto").strip().lower() or "auto"
-    if choice not in CONV_GRADIENTS_CHOICES:
+    choice = os.environ.get(CONV_REWRITES_ENV, "auto").strip().lower() or "auto"
+    if choice not in CONV_REWRITES_CHOICES:
         raise ValueError(
-            f"{CONV_GRADIENTS_ENV}={choice!r}: expected one of {', '.join(CONV_GRADIENTS_CHOICES)}"
+            f"{CONV_REWRITES_ENV}={choice!r}: expected one of {', '.join(CONV_REWRITES_CHOICES)}"
         )
     return choice == "on" or (choice == "auto" and jax.default_backend() == "cpu")
 
@@ -134,32 +175,34 @@ def conv_general_dilated(
     feature_group_count=1,
     precision=None,
 ):
-    """``lax.conv_general_dilated`` for ``nn.Conv`` with faster gradients on XLA:CPU.
+    """``lax.conv_general_dilated`` for ``nn.Conv``, faster on XLA:CPU.
 
-    Where :func:`conv_gradient_rewrites` (default: the CPU backend), plain NHWC convs with
-    a kernel larger than 1x1 go through
-    ``conv_stride1`` (stride 1) or ``stride2_conv`` (3x3, stride 2, pad 1, even height and
-    width, fewer than 128 input channels, at least 2500 pixels per image: from 128 channels
-    on, and on smaller images, XLA's own gradients were as fast or faster).
-    Same values as ``lax.conv_general_dilated``.
+    Where :func:`conv_rewrites` (default: the CPU backend), plain NHWC convs with
+    a kernel larger than 1x1 go through ``tap_sum_conv`` (stride 1, at most 3 input channels:
+    the image layer), ``conv_stride1`` (other stride-1 convs) or ``stride2_conv`` (3x3, stride
+    2, pad 1, even height and width, fewer than 128 input channels, at least 2500 pixels per
+    image: from 128 channels on, and on smaller images, XLA's own gradients were as fast or
+    faster). Same values as ``lax.conv_general_dilated``.
     """
     strides = tuple(window_strides)
     padding = tuple(map(tuple, padding))
     plain = (
-        conv_gradient_rewrites()
+        conv_rewrites()
         and feature_group_count == 1
         and precision is None
         and all(d == 1 for d in (lhs_dilation or (1, 1)) + (rhs_dilation or (1, 1)))
         and dimension_numbers == _nhwc_dimensions(lhs.shape, rhs.shape)
         and rhs.shape[:2] != (1, 1)
     )
+    # Symbolic sizes (jax.export of the forward): no gradient is traced, and the forward is
+    # XLA's direct conv.
+    symbolic = any(jax.export.is_symbolic_dim(d) for d in lhs.shape[1:3])
     if plain and strides == (1, 1):
+        if rhs.shape[2] <= _TAP_SUM_MAX_INPUT_CHANNELS and not symbolic:
+            return tap_sum_conv(lhs, rhs, padding)
         return conv_stride1(lhs, rhs, padding)
     even = lhs.shape[1] % 2 == 0 and lhs.shape[2] % 2 == 0
     narrow = rhs.shape[2] < _STRIDE2_MAX_INPUT_CHANNELS
-    # Symbolic sizes (jax.export of the forward): no gradient is traced, and the forward is
-    # XLA's direct conv either way.
-    symbolic = any(jax.export.is_symbolic_dim(d) for d in lhs.shape[1:3])
     large = not symbolic and lhs.shape[1] * lhs.shape[2] >= _STRIDE2_MIN_INPUT_PIXELS
     stride2 = strides == (2, 2) and rhs.shape[:2] == (3, 3) and padding == ((1, 1),) * 2
     if plain and stride2 and even and narrow and large:

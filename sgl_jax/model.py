@@ -13,8 +13,9 @@ branch: confidence block (3x3 convs 32 s1, 64 s2, 128 s2, 256 s2) and refinement
 ``h = H / 8``, ``w = W / 8``. Widths scale by ``ModelConfig.width`` except the 64 confidence
 channels and the 3 coordinate channels; the receptive branch's layers at 1/8 resolution and the
 fusion scale by ``ModelConfig.head_width`` where it is set. Every ``nn.Conv`` is given
-:func:`sgl_jax.conv_ops.conv_general_dilated` (XLA's forward, gradients rewritten to run faster on
-XLA:CPU, switched by ``SGL_CONV_GRADIENTS``); that module owns the convolutions themselves.
+:func:`sgl_jax.conv_ops.conv_general_dilated` (the image layer's forward and the gradients rewritten
+to run faster on XLA:CPU, switched by ``SGL_CONV_REWRITES``); that module owns the convolutions
+themselves.
 """
 
 from __future__ import annotations

@@ -402,3 +402,16 @@ def test_gpu_train_summary_skips_evaluations_where_every_frame_failed():
     ]
     reached = gpu_train.summarise([], rows, 0.0)["first_reached"]
     assert {hit["step"] for hit in reached.values()} == {2}
+
+
+def test_conv_ab_times_the_forward_without_the_rewrites():
+    ctx = cases.Context(smoke=True, repeats=1, peak_gflops=None, use_torch=False, conv_ab=True)
+    rows = cases.run_forward(ctx, cases.Shape("cpu", 32, 48, 1))
+    assert [row["name"] for row in rows] == [
+        "forward/cpu/32x48/b1",
+        "forward_xla_convs/cpu/32x48/b1",
+    ]
+    ab = rows[1]
+    assert ab["rewrites_speedup"] == pytest.approx(ab["jax_ms"] / rows[0]["jax_ms"])
+    # The A/B's forward is the other program: XLA's image-layer conv, not the tap sum.
+    assert rows[0]["flops"] != ab["flops"]

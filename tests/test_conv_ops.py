@@ -1,6 +1,6 @@
-"""The conv-gradient rewrites (sgl_jax/conv_ops.py): same values and gradients as XLA's convs.
+"""The conv rewrites (sgl_jax/conv_ops.py): same values and gradients as XLA's convs.
 
-Which of the network's convs take them, and the ``SGL_CONV_GRADIENTS`` switch, are tested with
+Which of the network's convs take them, and the ``SGL_CONV_REWRITES`` switch, are tested with
 the network in tests/test_model.py.
 """
 
@@ -73,3 +73,62 @@ def test_stride1_conv_gradients_match_lax():
     dy = jnp.asarray(rng.normal(size=y_ref.shape), jnp.float32)
     for got, expected in zip(vjp(dy)[:2], vjp_ref(dy), strict=True):
         np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize(
+    ("shape", "kernel", "padding"),
+    [((2, 9, 11, 3), 3, ((1, 1), (1, 1))), ((1, 8, 6, 1), 5, ((2, 1), (0, 3)))],
+)
+def test_tap_sum_conv_matches_lax_in_value_and_gradients(shape, kernel, padding):
+    rng = np.random.default_rng(2)
+    x = jnp.asarray(rng.normal(size=shape), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(kernel, kernel, shape[-1], 8)), jnp.float32)
+    dims = ("NHWC", "HWIO", "NHWC")
+    y_ref, vjp_ref = jax.vjp(
+        lambda x, w: jax.lax.conv_general_dilated(x, w, (1, 1), padding, dimension_numbers=dims),
+        x,
+        w,
+    )
+    forward = jax.jit(conv_ops.tap_sum_conv, static_argnums=2)
+    np.testing.assert_allclose(forward(x, w, padding), y_ref, rtol=1e-5, atol=1e-5)
+    y, vjp = jax.vjp(forward, x, w, padding)
+    np.testing.assert_allclose(y, y_ref, rtol=1e-5, atol=1e-5)
+    dy = jnp.asarray(rng.normal(size=y_ref.shape), jnp.float32)
+    for got, expected in zip(vjp(dy)[:2], vjp_ref(dy), strict=True):
+        np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
+
+
+def test_tap_sum_conv_accumulates_bfloat16_in_float32():
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.normal(size=(1, 8, 8, 3)), jnp.bfloat16)
+    w = jnp.asarray(rng.normal(size=(3, 3, 3, 4)), jnp.bfloat16)
+    padding = ((1, 1), (1, 1))
+    y = conv_ops.tap_sum_conv(x, w, padding)
+    assert y.dtype == jnp.bfloat16
+    exact = jax.lax.conv_general_dilated(
+        x.astype(jnp.float32),
+        w.astype(jnp.float32),
+        (1, 1),
+        padding,
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+    )
+    # One bfloat16 rounding of the float32 sum (relative 2^-8), not 27 of partial sums.
+    np.testing.assert_allclose(y.astype(jnp.float32), exact, rtol=2**-8, atol=1e-2)
+
+
+def test_image_layer_forward_is_the_tap_sum_and_its_gradient_the_conv():
+    # Without differentiation the 3-channel conv compiles to no XLA convolution at all; under
+    # jax.grad the forward is XLA's conv again (the sum would be recomputed in its consumers).
+    # A 4-channel input is not the image layer: XLA's conv in the forward.
+    def conv(x, w):
+        dims = jax.lax.conv_dimension_numbers(x.shape, w.shape, ("NHWC", "HWIO", "NHWC"))
+        return conv_ops.conv_general_dilated(x, w, (1, 1), ((1, 1), (1, 1)), dimension_numbers=dims)
+
+    def compiled_convs(fn, *args):
+        return jax.jit(fn).lower(*args).compile().as_text().count("convolution(")
+
+    image, w = jnp.ones((1, 16, 16, 3)), jnp.ones((3, 3, 3, 8))
+    assert compiled_convs(conv, image, w) == 0
+    value_and_weight_gradient = jax.value_and_grad(lambda w: jnp.sum(conv(image, w) ** 2))
+    assert compiled_convs(value_and_weight_gradient, w) == 2
+    assert compiled_convs(conv, jnp.ones((1, 16, 16, 4)), jnp.ones((3, 3, 4, 8))) == 1

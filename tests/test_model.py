@@ -257,7 +257,7 @@ def test_which_convs_take_the_gradient_rewrites(width, height, image_width, expe
 
 
 def test_conv_gradient_switch(monkeypatch):
-    # SGL_CONV_GRADIENTS=off traces XLA's own gradients; the values and gradients agree.
+    # SGL_CONV_REWRITES=off traces XLA's own gradients; the values and gradients agree.
     config = TINY_MODEL
     params = init_params(jax.random.PRNGKey(0), config)
     # 64x64: the first stride-2 conv of each branch (4096 input pixels) takes the
@@ -270,7 +270,7 @@ def test_conv_gradient_switch(monkeypatch):
 
     results = {}
     for choice, rewrites in (("off", 0), ("on", 10), ("auto", 10)):
-        monkeypatch.setenv(conv_ops.CONV_GRADIENTS_ENV, choice)
+        monkeypatch.setenv(conv_ops.CONV_REWRITES_ENV, choice)
         jax.clear_caches()  # the switch is read when a function is traced
         jaxpr = str(jax.make_jaxpr(loss)(params.variables))
         assert jaxpr.count("custom_vjp_call") == rewrites
@@ -279,9 +279,9 @@ def test_conv_gradient_switch(monkeypatch):
         jax.tree.leaves(results["on"]), jax.tree.leaves(results["off"]), strict=True
     ):
         np.testing.assert_allclose(got, expected, rtol=2e-4, atol=2e-4)
-    monkeypatch.setenv(conv_ops.CONV_GRADIENTS_ENV, "fast")
-    with pytest.raises(ValueError, match="SGL_CONV_GRADIENTS"):
-        conv_ops.conv_gradient_rewrites()
+    monkeypatch.setenv(conv_ops.CONV_REWRITES_ENV, "fast")
+    with pytest.raises(ValueError, match="SGL_CONV_REWRITES"):
+        conv_ops.conv_rewrites()
 
 
 def test_pixel_points_give_one_point_per_pixel_and_coord_is_the_one_at_fine_uv(tiny_params):
