@@ -1,13 +1,15 @@
-"""Per-layer conv timings: XLA's own gradients vs ``sgl_jax.conv_ops``'s rewrites vs PyTorch.
+"""Per-layer conv timings: XLA's own convs vs ``sgl_jax.conv_ops``'s rewrites vs PyTorch.
 
-``python -m benchmarks.conv_layers [--repeats N] [--json FILE]`` times, for each convolution
-shape of the paper net at 240x320 (batch 1) and the CPU-preset net at 120x160 (batch 4) and
-on its training crops (16 x 64x80), one
-jitted forward + backward (input and weight gradients of ``sum(relu(conv(x, w))^2)``) three
-ways, alternately in one process: ``lax`` (``jax.lax.conv_general_dilated`` and the gradients
-XLA derives), ``sgl_jax`` (``conv_ops.conv_general_dilated``, what ``nn.Conv`` calls in the
-model) and ``torch`` (``nn.Conv2d``, channels_last; skipped without torch). Medians in ms.
-This is the measurement behind the gradient rewrites in docs/PERFORMANCE.md.
+``python -m benchmarks.conv_layers [--repeats N] [--json FILE] [--forward]`` times, for each
+convolution shape of the paper net at 240x320 (batch 1) and the CPU-preset net at 120x160
+(batch 4), on its training crops (16 x 64x80) and on whole 240x320 frames (batch 2), 1x1 layers
+included, one jitted forward + backward (input and weight gradients of
+``sum(relu(conv(x, w))^2)``) three ways, alternately in one process: ``lax``
+(``jax.lax.conv_general_dilated`` and the gradients XLA derives), ``sgl_jax``
+(``conv_ops.conv_general_dilated``, what ``nn.Conv`` calls in the model) and ``torch``
+(``nn.Conv2d``, channels_last; skipped without torch); ``--forward`` times conv + ReLU without
+gradients instead (where ``sgl_jax`` computes the 3-channel image layer as a sum of taps).
+Medians in ms. This is the measurement behind the rewrites in docs/PERFORMANCE.md.
 """
 
 from __future__ import annotations
@@ -55,26 +57,51 @@ LAYERS = [
     ("cpu", 16, 8, 10, 64, 64, 3, 1),
     ("cpu", 16, 8, 10, 64, 128, 3, 1),
     ("cpu", 16, 8, 10, 128, 128, 3, 1),
+    # The 7-Scenes CPU preset's layers at 1/8 resolution (context_3x3=3: three of the six
+    # context convs are 1x1; the confidence head and the fusion are 1x1), on its crops and on
+    # whole 240x320 frames, batch 2.
+    ("cpu", 16, 8, 10, 64, 64, 1, 1),
+    ("cpu", 16, 8, 10, 128, 128, 1, 1),
+    ("cpu", 16, 8, 10, 64, 32, 1, 1),
+    ("cpu", 16, 8, 10, 32, 64, 1, 1),
+    ("cpu", 16, 8, 10, 192, 128, 1, 1),
+    ("cpu", 16, 8, 10, 128, 3, 1, 1),
+    ("cpu", 2, 240, 320, 3, 8, 3, 1),
+    ("cpu", 2, 240, 320, 8, 16, 3, 2),
+    ("cpu", 2, 120, 160, 16, 32, 3, 2),
+    ("cpu", 2, 60, 80, 32, 64, 3, 2),
+    ("cpu", 2, 30, 40, 64, 64, 3, 1),
+    ("cpu", 2, 30, 40, 64, 128, 3, 1),
+    ("cpu", 2, 30, 40, 64, 64, 1, 1),
+    ("cpu", 2, 30, 40, 128, 128, 1, 1),
+    ("cpu", 2, 30, 40, 64, 32, 1, 1),
+    ("cpu", 2, 30, 40, 32, 64, 1, 1),
+    ("cpu", 2, 30, 40, 192, 128, 1, 1),
+    ("cpu", 2, 30, 40, 128, 3, 1, 1),
 ]
 SMOKE_LAYERS = [("cpu", 1, 16, 24, 3, 8, 3, 1), ("cpu", 1, 16, 24, 8, 16, 3, 2)]
 
 
-def _jax_step(conv, x, w):
-    def loss(x, w):
-        return jnp.sum(jax.nn.relu(conv(x, w)) ** 2)
+def _jax_step(conv, x, w, forward_only: bool = False):
+    if forward_only:
+        fn = jax.jit(lambda x, w: jax.nn.relu(conv(x, w)))
+    else:
+        fn = jax.jit(jax.grad(lambda x, w: jnp.sum(jax.nn.relu(conv(x, w)) ** 2), argnums=(0, 1)))
+    jax.block_until_ready(fn(x, w))
+    return lambda: jax.block_until_ready(fn(x, w))
 
-    grad = jax.jit(jax.grad(loss, argnums=(0, 1)))
-    jax.block_until_ready(grad(x, w))
-    return lambda: jax.block_until_ready(grad(x, w))
 
-
-def _torch_step(torch, batch, height, width, cin, cout, kernel, stride):
+def _torch_step(torch, batch, height, width, cin, cout, kernel, stride, forward_only=False):
     x = torch.randn(batch, cin, height, width).contiguous(memory_format=torch.channels_last)
-    x.requires_grad_(True)
+    x.requires_grad_(not forward_only)
     conv = torch.nn.Conv2d(cin, cout, kernel, stride, kernel // 2)
     conv = conv.to(memory_format=torch.channels_last)
 
     def step():
+        if forward_only:
+            with torch.inference_mode():
+                torch.relu(conv(x))
+            return
         conv.zero_grad()
         x.grad = None
         (torch.relu(conv(x)) ** 2).sum().backward()
@@ -88,6 +115,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--smoke", action="store_true", help="two tiny layers, one repeat")
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument(
+        "--forward", action="store_true", help="time the forward (conv + ReLU) only, no gradients"
+    )
     args = parser.parse_args(argv)
     try:
         import torch
@@ -115,12 +145,18 @@ def main(argv: list[str] | None = None) -> list[dict]:
                 x, w, (stride, stride), pad, dimension_numbers=dims
             )
 
-        fns = {"lax": _jax_step(lax_conv, x, w), "sgl_jax": _jax_step(our_conv, x, w)}
+        fns = {
+            "lax": _jax_step(lax_conv, x, w, args.forward),
+            "sgl_jax": _jax_step(our_conv, x, w, args.forward),
+        }
         if torch is not None:
-            fns["torch"] = _torch_step(torch, batch, height, width, cin, cout, kernel, stride)
+            fns["torch"] = _torch_step(
+                torch, batch, height, width, cin, cout, kernel, stride, args.forward
+            )
         times = time_alternating(fns, repeats, lead_in=not args.smoke)
         row = {
             "name": f"{net}/b{batch}/{height}x{width}/{cin}->{cout}/k{kernel}s{stride}",
+            "pass": "forward" if args.forward else "forward+backward",
             **{f"{k}_ms": median(v) for k, v in times.items()},
         }
         rows.append(row)

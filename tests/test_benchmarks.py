@@ -161,11 +161,12 @@ def test_conv_layer_benchmark_smoke_run(tmp_path):
     from benchmarks import conv_layers
 
     out = tmp_path / "convs.json"
-    rows = conv_layers.main(["--smoke", "--json", str(out)])
-    assert json.loads(out.read_text()) == rows and len(rows) == 2
-    for row in rows:
-        assert row["lax_ms"] > 0 and row["sgl_jax_ms"] > 0
-        assert ("torch_ms" in row) == (torch is not None)
+    for flags, passes in (([], "forward+backward"), (["--forward"], "forward")):
+        rows = conv_layers.main(["--smoke", "--json", str(out), *flags])
+        assert json.loads(out.read_text()) == rows and len(rows) == 2
+        for row in rows:
+            assert row["lax_ms"] > 0 and row["sgl_jax_ms"] > 0 and row["pass"] == passes
+            assert ("torch_ms" in row) == (torch is not None)
 
 
 def test_crop_shape_benchmark_smoke_run(tmp_path):
