@@ -194,6 +194,7 @@ def main(argv: list[str] | None = None) -> dict:
         "machine": platform.processor() or platform.machine(),
         "cpu": timing.cpu_info(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "openblas_thread_timeout": os.environ.get("OPENBLAS_THREAD_TIMEOUT"),
         "conv_rewrites": os.environ.get("SGL_CONV_REWRITES", "auto"),
         "matmul_peak_gflops": peak,
         "load_avg_start": load_start,
