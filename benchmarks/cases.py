@@ -328,29 +328,26 @@ def run_forward(ctx: Context, shape: Shape) -> list[dict]:
         fns["torch"] = torch_forward_fn(torch, cfg, images_np)
     times = ctx.alternate(fns)
     peak = ctx.peak_from(times)
-    rows = [
-        result(
-            f"forward/{shape.tag}",
+
+    def row(variant: str, name: str, **extra) -> dict:
+        return result(
+            f"{name}/{shape.tag}",
             ctx,
-            times["jax"],
+            times[variant],
             times.get("torch"),
-            xla_flops(compiled["jax"]),
+            xla_flops(compiled[variant]),
             items=shape.batch,
             peak_gflops=peak,
             unit="ms per batch",
+            **extra,
         )
-    ]
+
+    rows = [row("jax", "forward")]
     if "xla_convs" in compiled:
         rows.append(
-            result(
-                f"forward_xla_convs/{shape.tag}",
-                ctx,
-                times["xla_convs"],
-                times.get("torch"),
-                xla_flops(compiled["xla_convs"]),
-                items=shape.batch,
-                peak_gflops=peak,
-                unit="ms per batch",
+            row(
+                "xla_convs",
+                "forward_xla_convs",
                 note="forward with SGL_CONV_REWRITES=off (XLA's own image-layer conv), "
                 "in the same alternation",
                 rewrites_speedup=median(times["xla_convs"]) / median(times["jax"]),
