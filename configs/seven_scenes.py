@@ -43,7 +43,8 @@ def get_config(preset: str = "paper") -> Config:
         # A 1.5x / 0.75x wider head at 1/8 resolution (model.head_width 0.375 / 0.1875) gave
         # 5.38 / 5.19 cm against 5.13 on seed 0, the wider one in 69 min (session 27).
         # Dropout on the fusion input (model.feature_dropout 0.05 / 0.2): 5.68 / 20.6 cm
-        # against 4.77 on seed 0, the same host (sessions 28-29): left at 0.
+        # against 4.77 on seed 0, the same host (sessions 28-29): left at 0. Peak rate 2e-3 /
+        # 5e-4: 5.27 / 4.67 cm; 112x96 crops, 8 a step: 5.36 cm / 1.30 deg (session 30): kept.
         return dataclasses.replace(
             config,
             # A 65-px receptive field (context_3x3=3), 27 % of the 240-px frame: on redkitchen-dev
